@@ -1,0 +1,126 @@
+//! Engine value impls for the domain types: the port type names and the
+//! cache encodings. Encodings are versioned by the engine's node versions,
+//! lossless (f32 bits), and checked on decode.
+
+use crate::{Btf, Image, Sampling};
+use meso_engine::codec::{Reader, Writer};
+use meso_engine::{CodecError, Data, Value};
+use std::any::Any;
+use std::sync::Arc;
+
+fn put_sampling(w: &mut Writer, s: &Sampling) {
+    w.str(&s.name);
+    w.u64(s.len() as u64);
+    for d in s.directions() {
+        w.f64(d.theta_deg);
+        w.f64(d.phi_deg);
+    }
+}
+
+fn get_sampling(r: &mut Reader) -> Result<Sampling, CodecError> {
+    let name = r.string()?;
+    let n = r.len(16)?;
+    let mut dirs = Vec::with_capacity(n);
+    for _ in 0..n {
+        let t = r.f64()?;
+        let p = r.f64()?;
+        dirs.push(crate::Direction::new(t, p));
+    }
+    Ok(Sampling::custom(&name, dirs))
+}
+
+impl Data for Image {
+    fn type_name(&self) -> &'static str {
+        "Image"
+    }
+    fn encode(&self, out: &mut Vec<u8>) {
+        let mut w = Writer::new(out);
+        w.u64(self.width() as u64);
+        w.u64(self.height() as u64);
+        w.u64(self.channels() as u64);
+        for n in self.names() {
+            w.str(n);
+        }
+        w.f32s(self.data());
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+impl Image {
+    /// Decoder registered with the engine for the disk cache.
+    pub fn decode_value(bytes: &[u8]) -> Result<Value, CodecError> {
+        let mut r = Reader::new(bytes, "Image");
+        let w = r.u64()? as usize;
+        let h = r.u64()? as usize;
+        let c = r.len(8)?;
+        let names = (0..c).map(|_| r.string()).collect::<Result<Vec<_>, _>>()?;
+        let data = r.f32s()?;
+        r.finish()?;
+        if w.checked_mul(h).and_then(|p| p.checked_mul(c)) != Some(data.len()) {
+            return Err(CodecError::new("Image", "size does not match the data"));
+        }
+        Ok(Arc::new(Image::from_data(w, h, c, data).with_names(names)))
+    }
+}
+
+impl Data for Btf {
+    fn type_name(&self) -> &'static str {
+        "Btf"
+    }
+    fn encode(&self, out: &mut Vec<u8>) {
+        let mut w = Writer::new(out);
+        w.u64(self.width() as u64);
+        w.u64(self.height() as u64);
+        w.u64(self.channels() as u64);
+        put_sampling(&mut w, self.views());
+        put_sampling(&mut w, self.lights());
+        w.f32s(self.data());
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+impl Btf {
+    /// Decoder registered with the engine for the disk cache.
+    pub fn decode_value(bytes: &[u8]) -> Result<Value, CodecError> {
+        let mut r = Reader::new(bytes, "Btf");
+        let w = r.u64()? as usize;
+        let h = r.u64()? as usize;
+        let c = r.u64()? as usize;
+        let views = get_sampling(&mut r)?;
+        let lights = get_sampling(&mut r)?;
+        let data = r.f32s()?;
+        r.finish()?;
+        Btf::from_data(w, h, c, views, lights, data)
+            .map(|b| Arc::new(b) as Value)
+            .map_err(|e| CodecError::new("Btf", e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn btf_and_image_survive_the_cache_encoding_bit_for_bit() {
+        let mut b = Btf::zeros(2, 3, 3, Sampling::rings(1, 40.0), Sampling::bonn81(), 1 << 24).unwrap();
+        for (i, x) in b.data_mut().iter_mut().enumerate() {
+            *x = (i as f32 * 0.37).sin() * 1e-3;
+        }
+        let mut bytes = Vec::new();
+        b.encode(&mut bytes);
+        let back = Btf::decode_value(&bytes).unwrap();
+        assert_eq!(back.as_any().downcast_ref::<Btf>().unwrap(), &b);
+        bytes.truncate(bytes.len() - 1);
+        assert!(Btf::decode_value(&bytes).is_err());
+
+        let img = Image::from_data(2, 1, 2, vec![0.5, -0.0, f32::MAX, 1e-30]).with_names(["a", "b"]);
+        let mut bytes = Vec::new();
+        img.encode(&mut bytes);
+        let back = Image::decode_value(&bytes).unwrap();
+        assert_eq!(back.as_any().downcast_ref::<Image>().unwrap(), &img);
+    }
+}
