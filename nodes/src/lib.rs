@@ -5,7 +5,9 @@
 
 pub mod btf;
 pub mod image;
+pub mod render;
 pub mod rng;
+pub mod synth;
 
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;
