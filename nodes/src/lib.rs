@@ -12,3 +12,6 @@ pub mod synth;
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;
 pub mod values;
+pub mod decorrelate;
+pub mod factorize;
+pub mod linalg;
