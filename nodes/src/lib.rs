@@ -3,9 +3,11 @@
 //! procedural crack patterns. Each module holds its algorithms as plain
 //! functions on plain types; node adapters for the engine are thin.
 
+pub mod align;
 pub mod btf;
 pub mod image;
 pub mod rng;
+pub mod sh;
 
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;

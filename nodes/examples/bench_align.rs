@@ -1,0 +1,150 @@
+//! Benchmark of the alignment (dissertation Tables 5.1 and 5.2, and the
+//! throughput target of issue 5). Run in release:
+//! `cargo run --release -p meso-nodes --example bench_align [threads]`.
+//! Prints the correlation time per pair on the `(2L+1)^3` grid for direct
+//! evaluation and the FFT path, and reflectance functions aligned per second.
+
+use meso_nodes::align::correlate::{GridWorkspace, PreparedFactors, ShFactors, So3Grid};
+use meso_nodes::align::factor::TexelProjector;
+use meso_nodes::align::{align_to_reference, AlignParams};
+use meso_nodes::rng::Rng;
+use meso_nodes::sh::wigner::{euler_zyz, mat_vec, real_wigner, transpose};
+use meso_nodes::sh::{eval_basis, sh_len, Projector, Quadrature};
+use meso_nodes::Sampling;
+use std::time::Instant;
+
+fn random_sh(rng: &mut Rng, l: usize) -> Vec<f64> {
+    (0..sh_len(l)).map(|i| rng.normal() / (1.0 + (i as f64).sqrt())).collect()
+}
+
+fn random_factors(rng: &mut Rng, l: usize, k: usize) -> ShFactors {
+    ShFactors {
+        l_max: l,
+        k,
+        view: (0..k).flat_map(|_| random_sh(rng, l)).collect(),
+        light: (0..k).flat_map(|_| random_sh(rng, l)).collect(),
+    }
+}
+
+/// Mean milliseconds of `f` over enough repetitions to take ~`budget_s`.
+fn time_ms(budget_s: f64, mut f: impl FnMut()) -> f64 {
+    let t = Instant::now();
+    f();
+    let once = t.elapsed().as_secs_f64();
+    let reps = ((budget_s / once.max(1e-9)) as usize).clamp(1, 1000);
+    let t = Instant::now();
+    for _ in 0..reps {
+        f();
+    }
+    t.elapsed().as_secs_f64() * 1e3 / reps as f64
+}
+
+fn main() {
+    let threads: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(2);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    let mut rng = Rng::new(1);
+    let dome = Sampling::dome151();
+
+    println!("Table 5.1: 2D spherical correlation on the (2L+1)^3 grid, ms per pair (1 thread)");
+    println!("{:>3} {:>10} {:>14} {:>12} {:>12}", "L", "grid", "eq5.7 |O|=151", "eq5.10 dir", "eq5.10 FFT");
+    for l in [4usize, 8, 16] {
+        let grid = So3Grid::new(l, std::f64::consts::PI);
+        let (a, b) = (random_sh(&mut rng, l), random_sh(&mut rng, l));
+        let mut out = vec![0.0; grid.len()];
+        let fft = time_ms(0.5, || grid.correlate2(&a, &b, &mut out));
+        let direct = if l <= 8 { time_ms(1.0, || grid.correlate2_direct(&a, &b, &mut out)) } else { f64::NAN };
+        // eq. 5.7 by quadrature on the dome: b sampled once, a evaluated at R^T w.
+        let q = Quadrature::for_sampling(&dome);
+        let mut y = vec![0.0; sh_len(l)];
+        let bs: Vec<f64> = q
+            .dirs
+            .iter()
+            .map(|d| {
+                eval_basis(l, *d, &mut y);
+                y.iter().zip(&b).map(|(u, v)| u * v).sum()
+            })
+            .collect();
+        let integ = time_ms(1.0, || {
+            for (i, o) in out.iter_mut().enumerate() {
+                let rt = transpose(&grid.rotation(i));
+                let mut s = 0.0;
+                for ((d, w), bv) in q.dirs.iter().zip(&q.weights).zip(&bs) {
+                    eval_basis(l, mat_vec(&rt, *d), &mut y);
+                    s += w * bv * y.iter().zip(&a).map(|(u, v)| u * v).sum::<f64>();
+                }
+                *o = s;
+            }
+        });
+        println!("{l:>3} {:>10} {integ:>14.3} {direct:>12.3} {fft:>12.3}", grid.len());
+    }
+
+    println!("\nTable 5.2: 4D correlation on the (2L+1)^3 grid, ms per pair (1 thread)");
+    println!("{:>3} {:>14} {:>14} {:>12} {:>12}", "L", "eq5.12 dir", "eq5.13 dir K4", "FFT K=4", "FFT K=6");
+    for l in [4usize, 8, 16] {
+        let grid = So3Grid::new(l, std::f64::consts::PI);
+        let mut out = vec![0.0; grid.len()];
+        let mut ws = GridWorkspace::default();
+        let mut row = Vec::new();
+        let n = sh_len(l);
+        let tensor_direct = if l <= 4 {
+            let ta: Vec<f64> = (0..n * n).map(|_| rng.normal()).collect();
+            let tb: Vec<f64> = (0..n * n).map(|_| rng.normal()).collect();
+            time_ms(1.0, || {
+                for (i, o) in out.iter_mut().enumerate() {
+                    let d = real_wigner(l, &grid.rotation(i));
+                    *o = meso_nodes::align::correlate::correlate4_tensor_direct(l, &ta, &tb, &d);
+                }
+            })
+        } else {
+            f64::NAN
+        };
+        let (a4, b4) = (random_factors(&mut rng, l, 4), random_factors(&mut rng, l, 4));
+        let direct4 = if l <= 8 { time_ms(1.0, || grid.correlate4_direct(&a4, &b4, &mut out)) } else { f64::NAN };
+        for k in [4usize, 6] {
+            let (a, b) = (random_factors(&mut rng, l, k), random_factors(&mut rng, l, k));
+            let (pa, pb) = (PreparedFactors::new(&a), PreparedFactors::new(&b));
+            row.push(time_ms(0.5, || grid.correlate4(&pa, &pb, &mut ws, &mut out)));
+        }
+        println!("{l:>3} {tensor_direct:>14.3} {direct4:>14.3} {:>12.3} {:>12.3}", row[0], row[1]);
+    }
+
+    println!("\nThroughput at L = 8, K = 4 on {threads} threads (max tilt 90 deg, 8 LM iterations)");
+    let p = AlignParams::default();
+    let grid = meso_nodes::align::grid_for(&p);
+    let reference = random_factors(&mut rng, p.band, p.rank);
+    let count = 4000;
+    let funcs: Vec<ShFactors> = (0..count)
+        .map(|_| {
+            let r = euler_zyz(rng.f64() * 6.28, rng.f64() * 0.8, rng.f64() * 6.28);
+            reference.rotated(&real_wigner(p.band, &r), false)
+        })
+        .collect();
+    let members: Vec<usize> = (0..count).collect();
+    pool.install(|| {
+        let t = Instant::now();
+        let res = align_to_reference(&grid, &funcs, &members, &reference, &p);
+        let s = t.elapsed().as_secs_f64();
+        println!("  grid + refinement: {count} functions in {s:.3} s = {:.0} per second", count as f64 / s);
+        let t = Instant::now();
+        let _ =
+            align_to_reference(&grid, &funcs, &members, &reference, &AlignParams { refine_iterations: 0, ..p.clone() });
+        let s2 = t.elapsed().as_secs_f64();
+        println!("  grid only:         {count} functions in {s2:.3} s = {:.0} per second", count as f64 / s2);
+        let worst = res.iter().map(|r| r.1).fold(f64::INFINITY, f64::min);
+        println!("  (lowest correlation / reference energy: {:.6})", worst / reference.norm2());
+    });
+    // Preprocessing: factorization + SH projection of bonn81 x bonn81 texels.
+    let s = Sampling::bonn81();
+    let tp =
+        TexelProjector::new(p.band, p.rank, Projector::for_sampling(p.band, &s), Projector::for_sampling(p.band, &s));
+    let mats: Vec<Vec<f64>> = (0..256).map(|_| (0..s.len() * s.len()).map(|_| rng.f64()).collect()).collect();
+    let t = Instant::now();
+    for m in &mats {
+        std::hint::black_box(tp.factorize(m));
+    }
+    let per = t.elapsed().as_secs_f64() / mats.len() as f64;
+    println!(
+        "  preprocessing (rank-4 factorization + SH projection, 81 x 81): {:.3} ms per texel, 1 thread",
+        per * 1e3
+    );
+}

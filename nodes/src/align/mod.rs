@@ -1,0 +1,516 @@
+//! Data-driven local coordinate systems (dissertation ch. 5): per texel, the
+//! rotation (normal and tangent) that best aligns its 4D reflectance
+//! function with a common reference, found without any reflectance model.
+//!
+//! Pipeline ([`align_btf`]): every texel's `V x L` matrix (mean over
+//! channels) is factorized into `K` view x light products and projected onto
+//! SH ([`factor`], eq. 5.13); each texel is correlated with the reference on
+//! a `(2L+1)^3` rotation grid by the SO(3) FFT ([`correlate`], eqs.
+//! 5.10-5.11); the grid maximum is refined by a damped Newton /
+//! Levenberg-Marquardt ascent ([`refine`]); the reference is re-estimated as
+//! the mean of the aligned functions until the total correlation stops
+//! growing (Algorithm 1). Non-uniform materials are first clustered by
+//! k-means under the orientation-invariant distance of eq. 5.14. The frames
+//! ([`Frames`]) then reparameterize the BTF ([`reparam`]).
+//!
+//! Frames are rotations `R_x` with `b_x(w_v, w_l) ~ a(R_x^T w_v, R_x^T w_l)`:
+//! the columns of `R_x` are the texel's tangent, bitangent and normal in the
+//! BTF's frame. Frames are defined up to one global rotation per cluster;
+//! with `center` the weighted mean frame of each cluster is the identity.
+
+pub mod correlate;
+pub mod factor;
+pub mod frames;
+pub mod refine;
+pub mod reparam;
+#[cfg(test)]
+mod tests;
+
+pub use correlate::{ShFactors, So3Grid};
+pub use frames::Frames;
+pub use reparam::{reparameterize, restore};
+
+use crate::rng::Rng;
+use crate::sh::wigner::{mat_mul, nearest_rotation, real_wigner, transpose, Mat3, IDENTITY};
+use crate::sh::{sh_len, Projector};
+use crate::Btf;
+use correlate::{argmax_grid, GridWorkspace, PreparedFactors};
+use factor::TexelProjector;
+use rayon::prelude::*;
+use refine::{refine_rotation, RefineReference};
+use serde::{Deserialize, Serialize};
+
+/// Parameters of the `Align` node (RON field names as below).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AlignParams {
+    /// SH band limit `L` (1..=16). The grid has `(2L+1)^3` rotations. Default: 8.
+    pub band: usize,
+    /// Number `K` of view x light products per reflectance function (eq.
+    /// 5.13), 1..=8. Default: 4.
+    pub rank: usize,
+    /// Maximum iterations of Algorithm 1 (>= 1). Default: 4.
+    pub iterations: usize,
+    /// Stop when the total correlation grows by less than this fraction
+    /// (0..1). Default: 1e-3.
+    pub tolerance: f64,
+    /// Levenberg-Marquardt iterations after the grid search (0 = grid only). Default: 8.
+    pub refine_iterations: usize,
+    /// Largest tilt of the normal searched on the grid, degrees (1..=180). Default: 90.
+    pub max_tilt_deg: f64,
+    /// Number of k-means clusters of the material (eq. 5.14; 1 = uniform). Default: 1.
+    pub clusters: usize,
+    /// k-means iterations when `clusters > 1`. Default: 4.
+    pub cluster_iterations: usize,
+    /// Seed of the random reference / cluster choices. Default: 0.
+    pub seed: u64,
+    /// Remove each cluster's mean rotation so frames are relative to the
+    /// mean surface frame. Default: true.
+    pub center: bool,
+}
+
+impl Default for AlignParams {
+    fn default() -> Self {
+        Self {
+            band: 8,
+            rank: 4,
+            iterations: 4,
+            tolerance: 1e-3,
+            refine_iterations: 8,
+            max_tilt_deg: 90.0,
+            clusters: 1,
+            cluster_iterations: 4,
+            seed: 0,
+            center: true,
+        }
+    }
+}
+
+/// Errors of the alignment.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AlignError {
+    #[error("parameter `{name}` = {value} is outside {range}")]
+    Param { name: &'static str, value: f64, range: &'static str },
+    #[error("BTF sample is not finite ({value}) at channel {channel}, texel {texel}, view {view}, light {light}")]
+    NonFinite { channel: usize, texel: usize, view: usize, light: usize, value: f32 },
+    #[error("frames are {frames_w}x{frames_h}, the BTF is {btf_w}x{btf_h}")]
+    FrameShape { frames_w: usize, frames_h: usize, btf_w: usize, btf_h: usize },
+    #[error("frame of texel {texel} is not a finite rotation")]
+    BadFrame { texel: usize },
+    #[error("{clusters} clusters requested for {texels} texels")]
+    TooManyClusters { clusters: usize, texels: usize },
+}
+
+impl AlignParams {
+    /// Checks every field against its documented range.
+    pub fn validate(&self) -> Result<(), AlignError> {
+        let bad = |name, value: f64, range| Err(AlignError::Param { name, value, range });
+        if !(1..=16).contains(&self.band) {
+            return bad("band", self.band as f64, "1..=16");
+        }
+        if !(1..=8).contains(&self.rank) {
+            return bad("rank", self.rank as f64, "1..=8");
+        }
+        if self.iterations < 1 {
+            return bad("iterations", self.iterations as f64, ">= 1");
+        }
+        if !(self.tolerance >= 0.0 && self.tolerance < 1.0) {
+            return bad("tolerance", self.tolerance, "[0, 1)");
+        }
+        if !(self.max_tilt_deg >= 1.0 && self.max_tilt_deg <= 180.0) {
+            return bad("max_tilt_deg", self.max_tilt_deg, "[1, 180]");
+        }
+        if self.clusters < 1 {
+            return bad("clusters", self.clusters as f64, ">= 1");
+        }
+        Ok(())
+    }
+}
+
+/// Result of [`align_btf`] / [`align_functions`].
+#[derive(Clone, Debug)]
+pub struct Alignment {
+    /// Per-texel rotation (texel-major).
+    pub rotations: Vec<Mat3>,
+    /// Per-texel final correlation with its cluster's reference.
+    pub correlations: Vec<f64>,
+    /// Per-texel cluster label (all 0 for one cluster).
+    pub labels: Vec<u32>,
+    /// Total correlation after each Algorithm-1 iteration, per cluster.
+    pub history: Vec<Vec<f64>>,
+    /// Final reference of each cluster, in the centred frame.
+    pub references: Vec<ShFactors>,
+}
+
+/// Per-texel SH factors of a BTF (channels averaged), after checking every
+/// sample is finite. Parallel over texels, deterministic.
+pub fn texel_factors(btf: &Btf, p: &AlignParams) -> Result<Vec<ShFactors>, AlignError> {
+    p.validate()?;
+    if let Some((c, x, y, v, l)) = btf.find_non_finite() {
+        let texel = y * btf.width() + x;
+        let value = btf.get(c, x, y, v, l);
+        return Err(AlignError::NonFinite { channel: c, texel, view: v, light: l, value });
+    }
+    let tp = TexelProjector::new(
+        p.band,
+        p.rank,
+        Projector::for_sampling(p.band, btf.views()),
+        Projector::for_sampling(p.band, btf.lights()),
+    );
+    let channels = btf.channels();
+    let inv = 1.0 / channels as f64;
+    Ok((0..btf.texels())
+        .into_par_iter()
+        .map_init(Vec::new, |m: &mut Vec<f64>, j| {
+            m.clear();
+            m.resize(btf.angular(), 0.0);
+            for c in 0..channels {
+                for (o, &x) in m.iter_mut().zip(btf.reflectance(c, j)) {
+                    *o += x as f64 * inv;
+                }
+            }
+            tp.factorize(m)
+        })
+        .collect())
+}
+
+/// A reference prepared for aligning many texels to it.
+pub struct PreparedReference {
+    pub grid_side: PreparedFactors,
+    pub refine_side: RefineReference,
+    pub zero: bool,
+}
+
+impl PreparedReference {
+    pub fn new(a: &ShFactors) -> Self {
+        Self { grid_side: PreparedFactors::new(a), refine_side: RefineReference::new(a), zero: a.norm2() <= 0.0 }
+    }
+}
+
+/// Scratch for [`align_one`].
+#[derive(Default)]
+pub struct AlignWorkspace {
+    grid: GridWorkspace,
+    values: Vec<f64>,
+}
+
+/// Aligns one reflectance function `b` to a prepared reference: grid
+/// maximum of eq. 5.13, then refinement. Returns the rotation `R` (with
+/// `b ~ R a`) and its correlation. A zero `b` or zero reference gives the
+/// identity with correlation 0.
+pub fn align_one(
+    grid: &So3Grid,
+    reference: &PreparedReference,
+    b: &ShFactors,
+    refine_iterations: usize,
+    ws: &mut AlignWorkspace,
+) -> (Mat3, f64) {
+    if reference.zero || b.norm2() <= 0.0 {
+        return (IDENTITY, 0.0);
+    }
+    ws.values.resize(grid.len(), 0.0);
+    grid.correlate4(&reference.grid_side, &PreparedFactors::new(b), &mut ws.grid, &mut ws.values);
+    let idx = argmax_grid(grid, &ws.values);
+    let r0 = grid.rotation(idx);
+    if refine_iterations == 0 {
+        return (r0, ws.values[idx]);
+    }
+    let out = refine_rotation(&reference.refine_side, b, &r0, refine_iterations);
+    (out.rotation, out.correlation)
+}
+
+const CHUNK: usize = 256;
+
+/// Mean of the aligned functions `D(R_x)^T b_x` over `members` (Algorithm 1,
+/// line 8), truncated to rank `k` by SVD of its SH tensor. Summed in fixed
+/// chunks combined in order, so the thread count does not change the result.
+pub fn mean_aligned(funcs: &[ShFactors], members: &[usize], rotations: &[Mat3], k: usize) -> ShFactors {
+    let l_max = funcs[0].l_max;
+    let n = sh_len(l_max);
+    let partial: Vec<Vec<f64>> = members
+        .par_chunks(CHUNK)
+        .map(|chunk| {
+            let mut t = vec![0.0; n * n];
+            for &x in chunk {
+                let b = &funcs[x];
+                if b.norm2() <= 0.0 {
+                    continue;
+                }
+                let a = b.rotated(&real_wigner(l_max, &rotations[x]), true);
+                for c in 0..a.k {
+                    let (v, l) = (a.view_comp(c), a.light_comp(c));
+                    for p in 0..n {
+                        let vp = v[p];
+                        if vp != 0.0 {
+                            for (o, lq) in t[p * n..(p + 1) * n].iter_mut().zip(l) {
+                                *o += vp * lq;
+                            }
+                        }
+                    }
+                }
+            }
+            t
+        })
+        .collect();
+    let mut t = vec![0.0; n * n];
+    for part in &partial {
+        for (o, x) in t.iter_mut().zip(part) {
+            *o += x;
+        }
+    }
+    let inv = 1.0 / members.len().max(1) as f64;
+    t.iter_mut().for_each(|x| *x *= inv);
+    truncate_tensor(l_max, &t, k)
+}
+
+/// Rank-`k` factors of an `n x n` SH tensor (view rows, light columns).
+pub fn truncate_tensor(l_max: usize, t: &[f64], k: usize) -> ShFactors {
+    let n = sh_len(l_max);
+    let m = nalgebra::DMatrix::from_fn(n, n, |i, j| t[i * n + j]);
+    let mut out = ShFactors::zeros(l_max, k);
+    if !m.iter().all(|x| x.is_finite()) || m.norm() <= 0.0 {
+        return out;
+    }
+    let svd = m.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let mut order: Vec<usize> = (0..svd.singular_values.len()).collect();
+    order.sort_by(|&i, &j| svd.singular_values[j].total_cmp(&svd.singular_values[i]).then(i.cmp(&j)));
+    for (c, &s) in order.iter().take(k).enumerate() {
+        let sigma = svd.singular_values[s];
+        for p in 0..n {
+            out.view[c * n + p] = u[(p, s)] * sigma;
+            out.light[c * n + p] = vt[(s, p)];
+        }
+    }
+    out
+}
+
+/// The rotation grid the parameters ask for.
+pub fn grid_for(p: &AlignParams) -> So3Grid {
+    So3Grid::new(p.band, p.max_tilt_deg.to_radians())
+}
+
+/// Aligns every member to `reference` (one pass of Algorithm 1, lines 5-7;
+/// parallel over members, results in member order).
+pub fn align_to_reference(
+    grid: &So3Grid,
+    funcs: &[ShFactors],
+    members: &[usize],
+    reference: &ShFactors,
+    p: &AlignParams,
+) -> Vec<(Mat3, f64)> {
+    let prep = PreparedReference::new(reference);
+    members
+        .par_iter()
+        .map_init(AlignWorkspace::default, |ws, &x| align_one(grid, &prep, &funcs[x], p.refine_iterations, ws))
+        .collect()
+}
+
+/// Algorithm 1 on one cluster: returns per-member rotations and
+/// correlations (written into the full-size slices), the reference and the
+/// history of total correlations.
+fn align_cluster(
+    grid: &So3Grid,
+    funcs: &[ShFactors],
+    members: &[usize],
+    init: ShFactors,
+    p: &AlignParams,
+    rotations: &mut [Mat3],
+    correlations: &mut [f64],
+) -> (ShFactors, Vec<f64>) {
+    let mut reference = init;
+    let mut history = Vec::new();
+    for _ in 0..p.iterations {
+        let res = align_to_reference(grid, funcs, members, &reference, p);
+        for (&x, &(r, c)) in members.iter().zip(&res) {
+            rotations[x] = r;
+            correlations[x] = c;
+        }
+        let total: f64 = res.iter().map(|r| r.1).sum();
+        let prev = history.last().copied();
+        history.push(total);
+        if reference.norm2() <= 0.0 {
+            break;
+        }
+        let next = mean_aligned(funcs, members, rotations, p.rank);
+        if let Some(prev) = prev {
+            if total - prev <= p.tolerance * total.abs() {
+                break;
+            }
+        }
+        reference = next;
+    }
+    (reference, history)
+}
+
+/// Rotates a cluster's frames so their correlation-weighted mean is the
+/// identity; returns the removed rotation `G` (frames become `R G^T`).
+fn center_frames(members: &[usize], rotations: &mut [Mat3], correlations: &[f64]) -> Mat3 {
+    let mut m = [[0.0; 3]; 3];
+    for &x in members {
+        let w = correlations[x].max(0.0);
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] += w * rotations[x][i][j];
+            }
+        }
+    }
+    let g = nearest_rotation(&m);
+    let gt = transpose(&g);
+    for &x in members {
+        rotations[x] = mat_mul(&rotations[x], &gt);
+    }
+    g
+}
+
+/// Seeded choice of a texel among those with above-median norm (so the
+/// first reference is not a shadowed texel).
+fn pick_reference(funcs: &[ShFactors], members: &[usize], rng: &mut Rng) -> usize {
+    let mut norms: Vec<(f64, usize)> = members.iter().map(|&x| (funcs[x].norm2(), x)).collect();
+    norms.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let upper = &norms[norms.len() / 2..];
+    upper[rng.below(upper.len())].1
+}
+
+/// Normalized best correlation of `b` with a prepared reference (eq. 5.14:
+/// `d = 1 - max C / (|a| |b|)`); 1 for a zero function.
+fn distance(
+    grid: &So3Grid,
+    prep: &PreparedReference,
+    a_norm: f64,
+    b: &ShFactors,
+    p: &AlignParams,
+    ws: &mut AlignWorkspace,
+) -> (f64, Mat3) {
+    let bn = b.norm2().sqrt();
+    if a_norm <= 0.0 || bn <= 0.0 {
+        return (1.0, IDENTITY);
+    }
+    let (r, c) = align_one(grid, prep, b, p.refine_iterations, ws);
+    (1.0 - c / (a_norm * bn), r)
+}
+
+/// k-means with the orientation-invariant distance (eq. 5.14). Returns the
+/// labels and the cluster centres (each the mean of its aligned members).
+pub fn cluster_functions(funcs: &[ShFactors], p: &AlignParams) -> Result<(Vec<u32>, Vec<ShFactors>), AlignError> {
+    p.validate()?;
+    let n = funcs.len();
+    if p.clusters > n {
+        return Err(AlignError::TooManyClusters { clusters: p.clusters, texels: n });
+    }
+    let grid = grid_for(p);
+    let all: Vec<usize> = (0..n).collect();
+    let mut rng = Rng::new(p.seed);
+    // k-means++ seeding with d^2 weights, deterministic.
+    let mut centers = vec![funcs[pick_reference(funcs, &all, &mut rng)].clone()];
+    let mut best_d = vec![f64::INFINITY; n];
+    while centers.len() < p.clusters {
+        let c = centers.last().unwrap();
+        let prep = PreparedReference::new(c);
+        let cn = c.norm2().sqrt();
+        let d: Vec<f64> = all
+            .par_iter()
+            .map_init(AlignWorkspace::default, |ws, &x| distance(&grid, &prep, cn, &funcs[x], p, ws).0)
+            .collect();
+        for (b, x) in best_d.iter_mut().zip(d) {
+            *b = b.min(x.max(0.0));
+        }
+        let total: f64 = best_d.iter().map(|d| d * d).sum();
+        let pick = if total > 0.0 {
+            let mut u = rng.f64() * total;
+            let mut k = n - 1;
+            for (i, d) in best_d.iter().enumerate() {
+                u -= d * d;
+                if u <= 0.0 {
+                    k = i;
+                    break;
+                }
+            }
+            k
+        } else {
+            rng.below(n)
+        };
+        centers.push(funcs[pick].clone());
+    }
+    let mut labels = vec![0u32; n];
+    let mut rotations = vec![IDENTITY; n];
+    for _ in 0..p.cluster_iterations.max(1) {
+        let preps: Vec<(PreparedReference, f64)> =
+            centers.iter().map(|c| (PreparedReference::new(c), c.norm2().sqrt())).collect();
+        let assign: Vec<(u32, Mat3)> = all
+            .par_iter()
+            .map_init(AlignWorkspace::default, |ws, &x| {
+                let mut best = (f64::INFINITY, 0u32, IDENTITY);
+                for (ci, (prep, cn)) in preps.iter().enumerate() {
+                    let (d, r) = distance(&grid, prep, *cn, &funcs[x], p, ws);
+                    if d < best.0 {
+                        best = (d, ci as u32, r);
+                    }
+                }
+                (best.1, best.2)
+            })
+            .collect();
+        let changed = assign.iter().zip(&labels).any(|(a, l)| a.0 != *l);
+        for (x, (l, r)) in assign.into_iter().enumerate() {
+            labels[x] = l;
+            rotations[x] = r;
+        }
+        for (ci, c) in centers.iter_mut().enumerate() {
+            let members: Vec<usize> = (0..n).filter(|&x| labels[x] == ci as u32).collect();
+            if !members.is_empty() {
+                *c = mean_aligned(funcs, &members, &rotations, p.rank);
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    Ok((labels, centers))
+}
+
+/// Algorithm 1 (with k-means for `clusters > 1`) on precomputed factors.
+pub fn align_functions(funcs: &[ShFactors], p: &AlignParams) -> Result<Alignment, AlignError> {
+    p.validate()?;
+    let n = funcs.len();
+    let grid = grid_for(p);
+    let mut rotations = vec![IDENTITY; n];
+    let mut correlations = vec![0.0; n];
+    let (labels, inits) = if p.clusters > 1 {
+        cluster_functions(funcs, p)?
+    } else {
+        let all: Vec<usize> = (0..n).collect();
+        let mut rng = Rng::new(p.seed);
+        let init = if n == 0 {
+            ShFactors::zeros(p.band, p.rank)
+        } else {
+            funcs[pick_reference(funcs, &all, &mut rng)].clone()
+        };
+        (vec![0; n], vec![init])
+    };
+    let mut history = Vec::new();
+    let mut references = Vec::new();
+    for (ci, init) in inits.into_iter().enumerate() {
+        let members: Vec<usize> = (0..n).filter(|&x| labels[x] == ci as u32).collect();
+        if members.is_empty() {
+            references.push(init);
+            history.push(Vec::new());
+            continue;
+        }
+        let (mut reference, h) = align_cluster(&grid, funcs, &members, init, p, &mut rotations, &mut correlations);
+        if p.center {
+            let g = center_frames(&members, &mut rotations, &correlations);
+            reference = reference.rotated(&real_wigner(p.band, &g), false);
+        }
+        references.push(reference);
+        history.push(h);
+    }
+    Ok(Alignment { rotations, correlations, labels, history, references })
+}
+
+/// Aligns a BTF: [`texel_factors`] then [`align_functions`]; returns the
+/// frames and the full result.
+pub fn align_btf(btf: &Btf, p: &AlignParams) -> Result<(Frames, Alignment), AlignError> {
+    let funcs = texel_factors(btf, p)?;
+    let a = align_functions(&funcs, p)?;
+    Ok((Frames::from_rotations(btf.width(), btf.height(), &a.rotations), a))
+}

@@ -1,0 +1,131 @@
+//! Angular reparameterization of a BTF into per-texel local frames and back
+//! (dissertation ch. 5: `B_Phi(wi, x, wo) = B(R_x^T wi, x, R_x^T wo)` for
+//! the data expressed in the frame; here with `R_x` mapping the local frame
+//! to the BTF's, the local-frame sample at direction `w` is read from the
+//! original at `R_x w`). Every texel's view and light directions are
+//! resampled by [`crate::Sampling::interpolate`] (three nearest samples,
+//! inverse-angle weights, a partition of unity), so the result stays within
+//! the range of the data. A direction rotated below the horizon reads its
+//! nearest measured directions (clamping); `restore` applies `R_x^T`, so
+//! `restore(reparameterize(b))` equals `b` up to the interpolation error.
+
+use super::{AlignError, Frames};
+use crate::sh::wigner::{mat_vec, transpose, Mat3};
+use crate::{Btf, Sampling};
+use rayon::prelude::*;
+
+fn check(btf: &Btf, frames: &Frames) -> Result<(), AlignError> {
+    if frames.width() != btf.width() || frames.height() != btf.height() {
+        return Err(AlignError::FrameShape {
+            frames_w: frames.width(),
+            frames_h: frames.height(),
+            btf_w: btf.width(),
+            btf_h: btf.height(),
+        });
+    }
+    if let Some(texel) = (0..frames.texels()).find(|&j| frames.raw(j).iter().any(|x| !x.is_finite())) {
+        return Err(AlignError::BadFrame { texel });
+    }
+    Ok(())
+}
+
+fn weights(s: &Sampling, r: &Mat3) -> Vec<Vec<(usize, f64)>> {
+    s.vectors().iter().map(|v| s.interpolate(mat_vec(r, *v))).collect()
+}
+
+fn resample(btf: &Btf, frames: &Frames, inverse: bool) -> Result<Btf, AlignError> {
+    check(btf, frames)?;
+    let (nv, nl) = (btf.views().len(), btf.lights().len());
+    let a = nv * nl;
+    let channels = btf.channels();
+    let texels = btf.texels();
+    // Per texel: C resampled V x L matrices; scattered into channel-major storage after.
+    let per: Vec<Vec<f32>> = (0..texels)
+        .into_par_iter()
+        .map(|j| {
+            let r = frames.rotation(j);
+            let r = if inverse { transpose(&r) } else { r };
+            let wv = weights(btf.views(), &r);
+            let wl = weights(btf.lights(), &r);
+            let mut out = vec![0.0f32; channels * a];
+            for c in 0..channels {
+                let src = btf.reflectance(c, j);
+                let dst = &mut out[c * a..(c + 1) * a];
+                for (v, wvv) in wv.iter().enumerate() {
+                    for (l, wll) in wl.iter().enumerate() {
+                        let mut s = 0.0f64;
+                        for &(iv, x) in wvv {
+                            for &(il, y) in wll {
+                                s += x * y * src[iv * nl + il] as f64;
+                            }
+                        }
+                        dst[v * nl + l] = s as f32;
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let mut data = vec![0.0f32; channels * texels * a];
+    for (j, o) in per.iter().enumerate() {
+        for c in 0..channels {
+            data[(c * texels + j) * a..(c * texels + j + 1) * a].copy_from_slice(&o[c * a..(c + 1) * a]);
+        }
+    }
+    Ok(Btf::from_data(btf.width(), btf.height(), channels, btf.views().clone(), btf.lights().clone(), data)
+        .expect("same shape as the input"))
+}
+
+/// The BTF expressed in the texels' local frames (same samplings).
+pub fn reparameterize(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
+    resample(btf, frames, false)
+}
+
+/// Inverse of [`reparameterize`]: back to the BTF's original frame.
+pub fn restore(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
+    resample(btf, frames, true)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sh::wigner::{euler_zyz, IDENTITY};
+
+    #[test]
+    fn identity_frames_leave_the_btf_unchanged_and_shapes_are_checked() {
+        let s = Sampling::rings(2, 60.0);
+        let mut b = Btf::zeros(2, 2, 2, s.clone(), s.clone(), 1 << 24).unwrap();
+        for (i, x) in b.data_mut().iter_mut().enumerate() {
+            *x = (i as f32 * 0.37).sin();
+        }
+        let f = Frames::from_rotations(2, 2, &[IDENTITY; 4]);
+        assert_eq!(reparameterize(&b, &f).unwrap(), b);
+        let wrong = Frames::identity(3, 1);
+        assert!(matches!(reparameterize(&b, &wrong), Err(AlignError::FrameShape { .. })));
+    }
+
+    #[test]
+    fn a_rotation_about_the_normal_by_a_sampling_symmetry_permutes_samples_exactly() {
+        // rings(2, 60): 6 and 12 azimuths per ring, so a twist of 60 degrees maps
+        // samples onto samples; reparameterize then restore is exact.
+        let s = Sampling::rings(2, 60.0);
+        let mut b = Btf::zeros(1, 1, 1, s.clone(), s.clone(), 1 << 24).unwrap();
+        for (i, x) in b.data_mut().iter_mut().enumerate() {
+            *x = (i as f32 * 0.11).cos();
+        }
+        let r = euler_zyz(std::f64::consts::FRAC_PI_3, 0.0, 0.0);
+        let f = Frames::from_rotations(1, 1, &[r]);
+        let a = reparameterize(&b, &f).unwrap();
+        // Local-frame sample at w equals the original at R w.
+        for v in 0..s.len() {
+            let rv = s.nearest(mat_vec(&r, s.vector(v)));
+            for l in 0..s.len() {
+                let rl = s.nearest(mat_vec(&r, s.vector(l)));
+                assert!((a.get(0, 0, 0, v, l) - b.get(0, 0, 0, rv, rl)).abs() < 1e-5);
+            }
+        }
+        let back = restore(&a, &f).unwrap();
+        let e = back.data().iter().zip(b.data()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(e < 1e-5, "{e}");
+    }
+}
