@@ -3,15 +3,17 @@
 //! procedural crack patterns. Each module holds its algorithms as plain
 //! functions on plain types; node adapters for the engine are thin.
 
+pub mod align;
 pub mod btf;
+pub mod decorrelate;
+pub mod factorize;
 pub mod image;
+pub mod linalg;
 pub mod render;
 pub mod rng;
+pub mod sh;
 pub mod synth;
+pub mod values;
 
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;
-pub mod values;
-pub mod decorrelate;
-pub mod factorize;
-pub mod linalg;
