@@ -3,6 +3,7 @@
 //! procedural crack patterns. Each module holds its algorithms as plain
 //! functions on plain types; node adapters for the engine are thin.
 
+pub mod adapters;
 pub mod btf;
 pub mod image;
 pub mod rng;
@@ -10,3 +11,4 @@ pub mod rng;
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;
 pub mod values;
+pub use adapters::register;

@@ -1,0 +1,338 @@
+//! The `meso` binary end to end, on small recipes of the real image nodes
+//! written into temporary directories: run reports and JSON, exit codes,
+//! diagnostics with line:column, graph/check/nodes/inspect, cache commands,
+//! concurrent runs, a killed run, and watch mode.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+fn meso() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_meso"))
+}
+
+struct Dir {
+    dir: tempfile::TempDir,
+}
+
+impl Dir {
+    fn new() -> Self {
+        let d = Self { dir: tempfile::tempdir().unwrap() };
+        d.png("in.png", 8, 4, 0);
+        d.write("r.ron", RECIPE);
+        d
+    }
+    fn path(&self, p: &str) -> PathBuf {
+        self.dir.path().join(p)
+    }
+    fn write(&self, p: &str, text: &str) {
+        std::fs::write(self.path(p), text).unwrap();
+    }
+    /// An RGB PNG whose pixel values depend on `seed`.
+    fn png(&self, p: &str, w: u32, h: u32, seed: u8) {
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x * 30) as u8 ^ seed, (y * 60) as u8, seed.wrapping_mul(7).wrapping_add(x as u8)])
+        });
+        img.save(self.path(p)).unwrap();
+    }
+    fn run(&self, args: &[&str]) -> Output {
+        meso().current_dir(self.dir.path()).args(args).output().unwrap()
+    }
+}
+
+const RECIPE: &str = r#"Recipe(
+    version: 2,
+    nodes: {
+        "img": LoadImage(path: "in.png"),
+        "png": SaveImage(image: "img", path: "copy.png"),
+        "exr": SaveImage(image: "img.image", path: "copy.exr"),
+    },
+    outputs: ["png", "exr"],
+)"#;
+
+fn json(out: &Output) -> serde_json::Value {
+    assert!(out.status.success() || out.status.code() == Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+fn statuses(v: &serde_json::Value) -> Vec<(String, String)> {
+    v["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| (n["name"].as_str().unwrap().to_string(), n["status"].as_str().unwrap().to_string()))
+        .collect()
+}
+
+fn pairs(list: &[(&str, &str)]) -> Vec<(String, String)> {
+    list.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect()
+}
+
+#[test]
+fn run_writes_files_reports_json_and_a_second_run_is_cached() {
+    let d = Dir::new();
+    let v = json(&d.run(&["run", "r.ron", "--json"]));
+    assert_eq!(statuses(&v), pairs(&[("img", "ran"), ("png", "ran"), ("exr", "ran")]));
+    assert_eq!(v["ok"], true);
+    let files: Vec<PathBuf> = v["files"].as_array().unwrap().iter().map(|f| PathBuf::from(f.as_str().unwrap())).collect();
+    assert_eq!(files, [Path::new("out/r/copy.png"), Path::new("out/r/copy.exr")]);
+    // The copies hold the input's pixels (PNG exactly; EXR as f32 of the 8-bit values).
+    let input = image::open(d.path("in.png")).unwrap().to_rgb8();
+    assert_eq!(image::open(d.path("out/r/copy.png")).unwrap().to_rgb8(), input);
+    assert_eq!(v["nodes"][1]["metrics"]["width"], 8.0);
+    assert!(d.path(".meso-cache/nodes").read_dir().unwrap().count() >= 3);
+
+    let v = json(&d.run(&["run", "r.ron", "--json", "--threads", "1"]));
+    assert_eq!(statuses(&v), pairs(&[("img", "cached"), ("png", "cached"), ("exr", "cached")]));
+
+    // Editing the input re-runs everything that depends on it; --target leaves the rest out.
+    d.png("in.png", 8, 4, 9);
+    let v = json(&d.run(&["run", "r.ron", "--json", "--target", "png"]));
+    assert_eq!(statuses(&v), pairs(&[("img", "ran"), ("png", "ran"), ("exr", "left_out")]));
+    let human = d.run(&["run", "r.ron", "--no-cache"]);
+    let text = String::from_utf8_lossy(&human.stdout);
+    assert!(text.contains("3 ran, 0 cached, 0 left out, 0 failed"), "{text}");
+    let quiet = d.run(&["run", "r.ron", "--quiet"]);
+    assert!(quiet.status.success() && quiet.stdout.is_empty());
+}
+
+#[test]
+fn an_invalid_recipe_exits_2_with_node_names_and_line_columns() {
+    let d = Dir::new();
+    let bad = r#"Recipe(
+    version: 2,
+    nodes: {
+        "img": LoadImage(path: "missing.png"),
+        "save": SaveImage(image: "imgg", path: "x.png"),
+        "odd": Blur(radius: 1),
+    },
+    outputs: ["save"],
+)"#;
+    d.write("bad.ron", bad);
+    for cmd in ["run", "check"] {
+        let out = d.run(&[cmd, "bad.ron"]);
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("bad.ron:4:32: node `img`: input file"), "{err}");
+        assert!(err.contains("bad.ron:5:34: node `save`: reference to an undefined node `imgg`"), "{err}");
+        assert!(err.contains("bad.ron:6:16: node `odd`: unknown node kind `Blur`"), "{err}");
+        assert!(err.contains("3 error(s)"), "{err}");
+    }
+    let out = d.run(&["run", "r.ron", "--target", "nothing"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown target `nothing`"));
+    assert_eq!(d.run(&["run", "r.ron", "--threads", "x"]).status.code(), Some(2));
+    let ok = d.run(&["check", "r.ron"]);
+    assert!(ok.status.success() && String::from_utf8_lossy(&ok.stdout).contains("ok (3 nodes"));
+}
+
+#[test]
+fn a_failing_node_exits_1_and_names_the_node() {
+    let d = Dir::new();
+    d.write("in.png", "not a png");
+    let out = d.run(&["run", "r.ron", "--json"]);
+    assert_eq!(out.status.code(), Some(1));
+    let v = json(&out);
+    assert_eq!(statuses(&v), pairs(&[("img", "failed"), ("png", "skipped"), ("exr", "skipped")]));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("node `img` (LoadImage) failed"));
+}
+
+#[test]
+fn graph_nodes_and_inspect_describe_what_is_there() {
+    let d = Dir::new();
+    let g = String::from_utf8(d.run(&["graph", "r.ron"]).stdout).unwrap();
+    assert!(g.starts_with("digraph \"r\""), "{g}");
+    assert_eq!(g.matches("(stale)").count(), 3, "{g}");
+    assert!(g.contains("\"img\" -> \"png\" [label=\"image → image\"]"), "{g}");
+    d.run(&["run", "r.ron", "--quiet", "--target", "png"]);
+    let g = String::from_utf8(d.run(&["graph", "r.ron"]).stdout).unwrap();
+    assert_eq!((g.matches("(cached)").count(), g.matches("(stale)").count()), (2, 1), "{g}");
+    let g = String::from_utf8(d.run(&["graph", "r.ron", "--target", "img"]).stdout).unwrap();
+    assert_eq!(g.matches("(left out)").count(), 2, "{g}");
+
+    let n = String::from_utf8(d.run(&["nodes"]).stdout).unwrap();
+    assert!(n.contains("LoadImage (v1)") && n.contains("input  image: Image") && n.contains("params path"), "{n}");
+
+    let i = String::from_utf8(d.run(&["inspect", "in.png"]).stdout).unwrap();
+    assert!(i.contains("PNG image 8 x 4, 3 channel(s)") && i.contains("8 bits"), "{i}");
+    d.run(&["run", "r.ron", "--quiet"]);
+    let i = String::from_utf8(d.run(&["inspect", "out/r/copy.exr"]).stdout).unwrap();
+    assert!(i.contains("OpenEXR image 8 x 4, 3 channel(s) [r, g, b]"), "{i}");
+    let obj = d.path(".meso-cache/objects").read_dir().unwrap().next().unwrap().unwrap().path();
+    let i = String::from_utf8(d.run(&["inspect", obj.to_str().unwrap()]).stdout).unwrap();
+    assert!(i.contains("meso cache object") && i.contains("checksum ok"), "{i}");
+    assert_eq!(d.run(&["inspect", "r.ron"]).status.code(), Some(2));
+}
+
+#[test]
+fn cache_clear_and_gc_empty_the_cache_and_the_next_run_recomputes() {
+    let d = Dir::new();
+    d.run(&["run", "r.ron", "--quiet"]);
+    let out = d.run(&["cache", "gc", "r.ron", "--cache-limit", "0"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(d.path(".meso-cache/objects").read_dir().unwrap().count(), 0);
+    let v = json(&d.run(&["run", "r.ron", "--json"]));
+    assert_eq!(statuses(&v).iter().filter(|(_, s)| s == "ran").count(), 3);
+    let out = d.run(&["cache", "clear", "--cache", ".meso-cache"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("removed"), "{out:?}");
+    assert_eq!(d.path(".meso-cache/nodes").read_dir().unwrap().count(), 0);
+    let v = json(&d.run(&["run", "r.ron", "--json"]));
+    assert_eq!(statuses(&v).iter().filter(|(_, s)| s == "ran").count(), 3);
+}
+
+/// A recipe big enough that a run takes a moment: one large image saved many times.
+fn big(d: &Dir) {
+    d.png("big.png", 600, 400, 3);
+    let mut nodes = String::from("\"img\": LoadImage(path: \"big.png\"),\n");
+    let mut outs = Vec::new();
+    for i in 0..12 {
+        let ext = if i % 2 == 0 { "png" } else { "exr" };
+        nodes += &format!("\"s{i}\": SaveImage(image: \"img\", path: \"s{i}.{ext}\"),\n");
+        outs.push(format!("\"s{i}\""));
+    }
+    d.write("big.ron", &format!("Recipe(version: 2, nodes: {{ {nodes} }}, outputs: [{}])", outs.join(", ")));
+}
+
+fn hashes_of_outputs(d: &Dir, out: &str) -> Vec<(String, String)> {
+    let mut v: Vec<(String, String)> = std::fs::read_dir(d.path(out))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| !p.file_name().unwrap().to_string_lossy().starts_with('.'))
+        .map(|p| {
+            let bytes = std::fs::read(&p).unwrap();
+            (p.file_name().unwrap().to_string_lossy().into_owned(), format!("{:x}", fnv(&bytes)))
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// FNV-1a, an independent content fingerprint for comparing outputs.
+fn fnv(b: &[u8]) -> u64 {
+    b.iter().fold(0xcbf29ce484222325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x100000001b3))
+}
+
+#[test]
+fn two_concurrent_runs_on_one_cache_both_succeed_with_identical_results() {
+    let d = Dir::new();
+    big(&d);
+    let children: Vec<_> = (0..2)
+        .map(|i| {
+            meso()
+                .current_dir(d.dir.path())
+                .args(["run", "big.ron", "--json", "--out", &format!("o{i}")])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let outs: Vec<Output> = children.into_iter().map(|c| c.wait_with_output().unwrap()).collect();
+    for o in &outs {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(json(o)["ok"], true);
+    }
+    assert_eq!(hashes_of_outputs(&d, "o0"), hashes_of_outputs(&d, "o1"));
+    assert_eq!(hashes_of_outputs(&d, "o0").len(), 12);
+}
+
+#[test]
+fn a_run_killed_at_any_point_is_followed_by_a_run_with_identical_results() {
+    let d = Dir::new();
+    big(&d);
+    let reference = d.run(&["run", "big.ron", "--quiet", "--no-cache", "--out", "ref"]);
+    assert!(reference.status.success());
+    let want = hashes_of_outputs(&d, "ref");
+    // Time a cold run, then kill runs at spread-out points within it.
+    let t0 = Instant::now();
+    assert!(d.run(&["run", "big.ron", "--quiet", "--cache", "timing-cache", "--out", "t"]).status.success());
+    let cold = t0.elapsed();
+    let mut seed = 0x2545f4914f6cdd1du64;
+    for round in 0..6 {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        let at = cold.mul_f64((seed % 1000) as f64 / 1000.0);
+        let mut child = meso()
+            .current_dir(d.dir.path())
+            .args(["run", "big.ron", "--quiet", "--out", "k"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(at);
+        let _ = child.kill(); // SIGKILL on Unix
+        let _ = child.wait();
+        let after = d.run(&["run", "big.ron", "--json", "--out", "k"]);
+        assert!(after.status.success(), "round {round}: {}", String::from_utf8_lossy(&after.stderr));
+        assert_eq!(hashes_of_outputs(&d, "k"), want, "round {round}, killed after {at:?}");
+        // Start the next round from a partially filled cache, as a kill leaves it.
+        if round % 2 == 1 {
+            d.run(&["cache", "clear", "big.ron"]);
+        }
+    }
+}
+
+#[test]
+fn watch_reruns_on_edits_reports_a_broken_recipe_and_recovers() {
+    let d = Dir::new();
+    let mut child = meso()
+        .current_dir(d.dir.path())
+        .args(["watch", "r.ron", "--no-cache", "--quiet", "--max-rebuilds", "4", "--debounce-ms", "150"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (tx, rx) = mpsc::channel();
+    let stdout = child.stdout.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines() {
+            if tx.send(line.unwrap()).is_err() {
+                break;
+            }
+        }
+    });
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut next = || {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(l) => l,
+            Err(e) => {
+                let _ = child.kill();
+                panic!("watch gave no line in time: {e}");
+            }
+        }
+    };
+    assert!(next().starts_with("[build 0] ran: [img, png, exr]"));
+    std::thread::sleep(Duration::from_millis(300));
+    // An editor's save: write a temporary file, then rename it over the input.
+    d.png("in.tmp.png", 8, 4, 42);
+    std::fs::rename(d.path("in.tmp.png"), d.path("in.png")).unwrap();
+    assert!(next().starts_with("[build 1] ran: [img, png, exr]"));
+    // Touching only the saved copies' recipe parameter re-runs one node.
+    d.write("r.ron", &RECIPE.replace("copy.exr", "copy2.exr"));
+    assert!(next().starts_with("[build 2] ran: [exr] (1 ran, 2 cached"));
+    d.write("r.ron", &RECIPE[..RECIPE.len() - 20]);
+    assert!(next().starts_with("[build 3] recipe invalid"));
+    d.write("r.ron", RECIPE);
+    let l = next();
+    assert!(l.starts_with("[build 4] ran: [exr] (1 ran, 2 cached"), "{l}");
+    let t0 = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            assert!(status.success());
+            break;
+        }
+        if t0.elapsed() > Duration::from_secs(10) {
+            let _ = child.kill();
+            panic!("watch did not stop after --max-rebuilds");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(err.contains("r.ron:"), "the broken recipe is reported: {err}");
+    assert!(d.path("out/r/copy2.exr").is_file());
+}

@@ -1,0 +1,17 @@
+//! Node adapters: the thin layer that declares each capability to the engine
+//! (kind, version, ports, parameters) and calls the library function. The
+//! list below is the whole set of node kinds and value decoders the `meso`
+//! CLI knows; add a line per new adapter.
+
+pub mod image;
+
+pub use self::image::describe_file;
+
+/// Registers every domain node kind and value decoder.
+pub fn register(reg: &mut meso_engine::Registry) {
+    reg.register_decoder("Image", crate::Image::decode_value);
+    reg.register_decoder("Btf", crate::Btf::decode_value);
+    reg.register_decoder("Metrics", meso_engine::Metrics::decode);
+    reg.register::<image::LoadImage>();
+    reg.register::<image::SaveImage>();
+}
