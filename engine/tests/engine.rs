@@ -350,9 +350,10 @@ fn pos(text: &str, needle: &str, n: usize) -> (usize, usize) {
 
 #[track_caller]
 fn assert_error(errs: &RecipeErrors, node: Option<&str>, at: (usize, usize), contains: &str) {
-    let found = errs.errors.iter().any(|e| {
-        e.node.as_deref() == node && (e.line, e.column) == at && e.message.contains(contains)
-    });
+    let found = errs
+        .errors
+        .iter()
+        .any(|e| e.node.as_deref() == node && (e.line, e.column) == at && e.message.contains(contains));
     assert!(found, "no error for node {node:?} at {at:?} containing {contains:?} in:\n{errs}");
     let line = format!("{}:{}:", at.0, at.1);
     assert!(errs.to_string().contains(&line));

@@ -3,6 +3,7 @@
 //! procedural crack patterns. Each module holds its algorithms as plain
 //! functions on plain types; node adapters for the engine are thin.
 
+pub mod adapters;
 pub mod align;
 pub mod btf;
 pub mod decorrelate;
@@ -15,5 +16,6 @@ pub mod sh;
 pub mod synth;
 pub mod values;
 
+pub use adapters::register;
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;

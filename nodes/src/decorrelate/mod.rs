@@ -311,6 +311,9 @@ mod tests {
             DecorrelateError::NeedsRgb { model: ColourModel::Pca, channels: 1 }
         );
         b.set(0, 1, 1, 0, 0, f32::INFINITY);
-        assert!(matches!(decorrelate(&b, ColourModel::Rgb), Err(DecorrelateError::Btf(BtfError::NonFinite { x: 1, y: 1, .. }))));
+        assert!(matches!(
+            decorrelate(&b, ColourModel::Rgb),
+            Err(DecorrelateError::Btf(BtfError::NonFinite { x: 1, y: 1, .. }))
+        ));
     }
 }

@@ -308,8 +308,9 @@ impl Factorized {
                         chans.iter().map(|cb| (cb.col_label[r] as usize, cb.column_vectors(r))).collect()
                     })
                     .collect();
-                let chunks: Vec<(usize, usize)> =
-                    (0..n.div_ceil(DECODE_CHUNK)).map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n))).collect();
+                let chunks: Vec<(usize, usize)> = (0..n.div_ceil(DECODE_CHUNK))
+                    .map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n)))
+                    .collect();
                 let parts: Vec<Vec<f32>> = chunks
                     .par_iter()
                     .map(|&(j0, j1)| {
@@ -339,8 +340,9 @@ impl Factorized {
             Repr::Tucker(chans) => {
                 let gs: Vec<Vec<Vec<f32>>> =
                     pairs.iter().map(|&(v, li)| chans.iter().map(|t| t.contract_angular(v, li)).collect()).collect();
-                let chunks: Vec<(usize, usize)> =
-                    (0..n.div_ceil(DECODE_CHUNK)).map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n))).collect();
+                let chunks: Vec<(usize, usize)> = (0..n.div_ceil(DECODE_CHUNK))
+                    .map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n)))
+                    .collect();
                 let parts: Vec<Vec<f32>> = chunks
                     .par_iter()
                     .map(|&(j0, j1)| {

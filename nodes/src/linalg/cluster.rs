@@ -41,11 +41,12 @@ pub fn kmeans(a: &RowMat, k: usize, iterations: usize, seed: u64) -> Clustering 
         let pick = if total > 0.0 {
             let t = rng.f64() * total;
             let mut acc = 0.0;
-            best.iter().position(|d| {
-                acc += d;
-                acc > t
-            })
-            .unwrap_or(n - 1)
+            best.iter()
+                .position(|d| {
+                    acc += d;
+                    acc > t
+                })
+                .unwrap_or(n - 1)
         } else {
             rng.below(n)
         };
@@ -249,9 +250,8 @@ mod tests {
     #[test]
     fn kmeans_separates_blobs_and_is_thread_independent() {
         let a = blobs();
-        let run = |t: usize| {
-            rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| kmeans(&a, 3, 20, 7))
-        };
+        let run =
+            |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| kmeans(&a, 3, 20, 7));
         let c = run(1);
         assert_eq!(c, run(2));
         for i in 0..90 {

@@ -11,10 +11,10 @@ pub mod cluster;
 pub mod tucker;
 
 use crate::rng::Rng;
+use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::matmul;
 use faer::linalg::svd::ComputeSvdVectors;
-use faer::diag::Diag;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
@@ -158,8 +158,15 @@ pub fn sym_eigen(a: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>), LinalgError
         Default::default(),
     );
     let mut buf = MemBuffer::new(scratch);
-    faer::linalg::evd::self_adjoint_evd(a, s.as_mut(), Some(u.as_mut()), Par::Seq, MemStack::new(&mut buf), Default::default())
-        .map_err(|_| LinalgError::EvdNoConvergence { n })?;
+    faer::linalg::evd::self_adjoint_evd(
+        a,
+        s.as_mut(),
+        Some(u.as_mut()),
+        Par::Seq,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .map_err(|_| LinalgError::EvdNoConvergence { n })?;
     // faer returns ascending eigenvalues; reverse to nonincreasing.
     let vals: Vec<f64> = (0..n).rev().map(|i| s.column_vector()[i]).collect();
     let vecs = Mat::from_fn(n, n, |i, j| u[(i, n - 1 - j)]);
@@ -268,7 +275,11 @@ pub fn exact_svd(a: &RowMat, k: usize) -> Result<Truncated, LinalgError> {
     let (u, s, v) = thin_svd(a.to_f64().as_ref())?;
     let smax = s.first().copied().unwrap_or(0.0);
     let k = s.iter().take(k).take_while(|&&x| x > smax * 1e-12 && x > 0.0).count();
-    Ok(Truncated { u: RowMat::from_f64(u.as_ref().subcols(0, k)), s: s[..k].to_vec(), w: RowMat::from_f64(v.as_ref().subcols(0, k)) })
+    Ok(Truncated {
+        u: RowMat::from_f64(u.as_ref().subcols(0, k)),
+        s: s[..k].to_vec(),
+        w: RowMat::from_f64(v.as_ref().subcols(0, k)),
+    })
 }
 
 /// A matrix seen only through products, so randomized SVD runs the same on
@@ -401,11 +412,9 @@ pub(crate) mod tests {
         let a = with_spectrum(700, 520, &s, 5);
         let k = 12;
         let optimal = s[k..].iter().map(|x| x * x).sum::<f64>().sqrt();
-        for solver in [
-            Solver::Randomized { oversample: 10, power_iters: 3 },
-            Solver::EmPca { iterations: 30 },
-            Solver::Exact,
-        ] {
+        for solver in
+            [Solver::Randomized { oversample: 10, power_iters: 3 }, Solver::EmPca { iterations: 30 }, Solver::Exact]
+        {
             let t = truncated_svd(&a, k, solver, 9).unwrap();
             assert_eq!(t.rank(), k);
             let e = residual(&a, &t);

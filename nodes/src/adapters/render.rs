@@ -1,0 +1,79 @@
+//! Nodes `Render` (a preview of any BTF on a plane or sphere) and
+//! `Compare` (reference | result | magnified difference, with the error).
+
+use super::common::{source, BTF_TYPES};
+use crate::render::{compare_images, render, RenderParams};
+use crate::Image;
+use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port};
+use serde::{Deserialize, Serialize};
+
+pub struct Render;
+
+impl Node for Render {
+    const KIND: &'static str = "Render";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Preview render of a dense or compressed BTF on a plane or a sphere";
+    const INPUTS: &'static [Port] = &[Port::new("btf", BTF_TYPES, "what to render")];
+    const OUTPUTS: &'static [Port] = &[Port::new("image", &["Image"], "linear RGB render")];
+    type Params = RenderParams;
+
+    fn check(p: &Self::Params) -> Result<(), ParamError> {
+        p.validate().map_err(|e| ParamError::whole(e.to_string()))
+    }
+
+    fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let img = render(source(ctx, "btf")?, p)?;
+        ctx.output("image", img);
+        Ok(())
+    }
+}
+
+pub struct Compare;
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompareParams {
+    /// Magnification of the absolute difference panel. Default 10.
+    #[serde(default = "ten")]
+    pub scale: f32,
+}
+
+fn ten() -> f32 {
+    10.0
+}
+
+impl Node for Compare {
+    const KIND: &'static str = "Compare";
+    const VERSION: u32 = 1;
+    const DOC: &'static str =
+        "Side-by-side reference | result | magnified difference of two images, with RMSE and PSNR";
+    const INPUTS: &'static [Port] =
+        &[Port::new("reference", &["Image"], "the reference"), Port::new("result", &["Image"], "the result")];
+    const OUTPUTS: &'static [Port] = &[
+        Port::new("image", &["Image"], "the three panels side by side"),
+        Port::new("metrics", &["Metrics"], "rmse, psnr_db (peak = reference maximum)"),
+    ];
+    type Params = CompareParams;
+
+    fn check(p: &Self::Params) -> Result<(), ParamError> {
+        if p.scale.is_finite() && p.scale > 0.0 {
+            Ok(())
+        } else {
+            Err(ParamError::field("scale", format!("must be finite and > 0, got {}", p.scale)))
+        }
+    }
+
+    fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let (a, b) = (ctx.input::<Image>("reference")?, ctx.input::<Image>("result")?);
+        let panels = compare_images(a, b, p.scale)?;
+        let mut m = Metrics::new();
+        let n = a.data().len().max(1) as f64;
+        let se: f64 = a.data().iter().zip(b.data()).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
+        let rmse = (se / n).sqrt();
+        let peak = a.range().1.max(f32::MIN_POSITIVE) as f64;
+        m.set("rmse", rmse).set("psnr_db", 20.0 * (peak / rmse.max(1e-30)).log10());
+        ctx.output("image", panels);
+        ctx.output("metrics", m);
+        Ok(())
+    }
+}
