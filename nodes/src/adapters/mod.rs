@@ -4,6 +4,7 @@
 //! CLI knows; add a line per new adapter.
 
 pub mod common;
+pub mod factorize;
 pub mod image;
 pub mod render;
 pub mod synth;
@@ -15,9 +16,13 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register_decoder("Image", crate::Image::decode_value);
     reg.register_decoder("Btf", crate::Btf::decode_value);
     reg.register_decoder("Metrics", meso_engine::Metrics::decode);
+    reg.register_decoder("Factorized", crate::factorize::Factorized::decode_value);
+    reg.register_decoder("Frames", crate::align::Frames::decode_value);
     reg.register::<image::LoadImage>();
     reg.register::<image::SaveImage>();
     reg.register::<synth::Synth>();
     reg.register::<render::Render>();
     reg.register::<render::Compare>();
+    reg.register::<factorize::Decorrelate>();
+    reg.register::<factorize::Factorize>();
 }
