@@ -3,9 +3,11 @@
 //! analogies and metrics work on either without densifying.
 
 mod dense;
+mod half;
 mod sampling;
 
 pub use dense::{Btf, DEFAULT_MEMORY_BUDGET};
+pub use half::{HalfBtf, HalfError};
 pub use sampling::{Direction, Sampling};
 
 /// Anything that can produce BTF samples: a dense [`Btf`] or a compressed one.

@@ -1,0 +1,356 @@
+//! Image collections that make up a dense BTF: the UBO2003/ATRIUM zip
+//! archives and the UTIA layout, whose file names carry the angles
+//! (`tl045 pl120 tv000 pv000.jpg`, `tl000_pl000_tv000_pv000.exr`;
+//! bonn-btf.md §11), and image stacks described by a RON manifest.
+//!
+//! Directions are collected from the names: views and lights are each a
+//! [`Sampling`] ordered ring by ring, by theta then phi, so the order never
+//! depends on the archive's entry order. Every (view, light) combination must
+//! be present exactly once. The BTF's size is checked against the memory
+//! budget before it is allocated.
+
+use super::image_io::{decode_image_bytes, encode_exr, encode_png, PngOptions, ReadOptions};
+use super::{FormatError, HdrOrientation};
+use crate::btf::{Btf, Direction, Sampling};
+use crate::image::Image;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// Options for archive, directory and stack readers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ArchiveOptions {
+    /// Image decoding; alpha is always dropped. The default decodes 8-bit
+    /// images as sRGB and orients ATRIUM HDR files as btf-extractor does.
+    pub read: ReadOptions,
+    /// Refuse BTFs whose dense f32 storage would exceed this.
+    pub budget_bytes: u64,
+}
+
+impl Default for ArchiveOptions {
+    fn default() -> Self {
+        Self {
+            read: ReadOptions { hdr_orientation: HdrOrientation::BtfExtractor, ..ReadOptions::default() },
+            budget_bytes: crate::btf::DEFAULT_MEMORY_BUDGET,
+        }
+    }
+}
+
+/// Image extensions the archive readers decode; other entries are ignored.
+const IMAGE_EXTS: [&str; 5] = ["jpg", "jpeg", "png", "hdr", "exr"];
+
+/// Integer angles in degrees, `[theta_l, phi_l, theta_v, phi_v]`.
+type Angles = [u32; 4];
+
+/// The angles of an image entry name, parsed from its end; `None` for
+/// entries that are not images. The stem must end in
+/// `tlDDD?plDDD?tvDDD?pvDDD` with `?` a space or underscore; anything
+/// before it (folders, running numbers) is allowed.
+pub(crate) fn parse_name(name: &str) -> Option<Result<Angles, FormatError>> {
+    let (stem, ext) = name.rsplit_once('.')?;
+    if !IMAGE_EXTS.contains(&ext.to_ascii_lowercase().as_str()) {
+        return None;
+    }
+    let bad = || FormatError::invalid(format!("entry {name:?}"), "name does not end in tlDDD plDDD tvDDD pvDDD");
+    let b = stem.as_bytes();
+    if b.len() < 23 {
+        return Some(Err(bad()));
+    }
+    let tail = &b[b.len() - 23..];
+    let mut out = [0u32; 4];
+    for (i, prefix) in [b"tl", b"pl", b"tv", b"pv"].iter().enumerate() {
+        let f = &tail[6 * i..6 * i + 5];
+        if &f[..2] != *prefix
+            || !f[2..].iter().all(u8::is_ascii_digit)
+            || (i < 3 && !matches!(tail[6 * i + 5], b' ' | b'_'))
+        {
+            return Some(Err(bad()));
+        }
+        out[i] = f[2..].iter().fold(0, |a, &d| a * 10 + (d - b'0') as u32);
+    }
+    Some(Ok(out))
+}
+
+/// Directions sorted ring by ring (theta, then phi).
+fn sorted_sampling(name: &str, mut dirs: Vec<Direction>) -> Sampling {
+    dirs.sort_by(|a, b| a.theta_deg.total_cmp(&b.theta_deg).then(a.phi_deg.total_cmp(&b.phi_deg)));
+    dirs.dedup();
+    Sampling::custom(name, dirs)
+}
+
+/// Where the image bytes come from.
+enum Source {
+    Zip(zip::ZipArchive<std::io::BufReader<std::fs::File>>),
+    Files(Vec<PathBuf>),
+}
+
+impl Source {
+    fn bytes(&mut self, index: usize) -> Result<Vec<u8>, FormatError> {
+        match self {
+            Source::Zip(z) => {
+                let mut e = z.by_index(index).map_err(|e| FormatError::Zip(e.to_string()))?;
+                let mut b = Vec::with_capacity(e.size().min(1 << 28) as usize);
+                e.read_to_end(&mut b).map_err(|e| FormatError::Zip(e.to_string()))?;
+                Ok(b)
+            }
+            Source::Files(p) => super::read_file(&p[index]),
+        }
+    }
+}
+
+/// One image to place: source index, display name, view and light.
+struct Item {
+    index: usize,
+    name: String,
+    view: Direction,
+    light: Direction,
+}
+
+/// Images decoded in parallel per batch, then scattered into the BTF.
+const BATCH: usize = 32;
+
+fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions) -> Result<Btf, FormatError> {
+    if items.is_empty() {
+        return Err(FormatError::invalid(what, "no images with angle names"));
+    }
+    let views = sorted_sampling("archive-views", items.iter().map(|i| i.view).collect());
+    let lights = sorted_sampling("archive-lights", items.iter().map(|i| i.light).collect());
+    let key = |d: &Direction| (d.theta_deg.to_bits(), d.phi_deg.to_bits());
+    let vi: BTreeMap<_, usize> = views.directions().iter().enumerate().map(|(i, d)| (key(d), i)).collect();
+    let li: BTreeMap<_, usize> = lights.directions().iter().enumerate().map(|(i, d)| (key(d), i)).collect();
+    let (nv, nl) = (views.len(), lights.len());
+    let mut slot: Vec<Option<usize>> = vec![None; nv * nl];
+    for (k, it) in items.iter().enumerate() {
+        let r = vi[&key(&it.view)] * nl + li[&key(&it.light)];
+        if let Some(prev) = slot[r] {
+            return Err(FormatError::Duplicate {
+                what: what.into(),
+                first: items[prev].name.clone(),
+                second: it.name.clone(),
+            });
+        }
+        slot[r] = Some(k);
+    }
+    if let Some(r) = slot.iter().position(Option::is_none) {
+        let (v, l) = (views.direction(r / nl), lights.direction(r % nl));
+        return Err(FormatError::Missing {
+            what: what.into(),
+            view_theta: v.theta_deg,
+            view_phi: v.phi_deg,
+            light_theta: l.theta_deg,
+            light_phi: l.phi_deg,
+        });
+    }
+    let read = ReadOptions { keep_alpha: false, ..opts.read.clone() };
+    let order: Vec<(usize, usize)> = slot.iter().enumerate().map(|(r, k)| (r, k.unwrap())).collect();
+    let mut btf: Option<Btf> = None;
+    let mut shape = (0, 0, 0);
+    for batch in order.chunks(BATCH) {
+        let raw: Vec<(usize, &Item, Vec<u8>)> = batch
+            .iter()
+            .map(|&(r, k)| Ok((r, &items[k], src.bytes(items[k].index)?)))
+            .collect::<Result<_, FormatError>>()?;
+        let imgs: Vec<(usize, Image)> = raw
+            .par_iter()
+            .map(|(r, it, b)| Ok((*r, decode_image_bytes(b, &it.name, &read)?)))
+            .collect::<Result<_, FormatError>>()?;
+        if btf.is_none() {
+            let f = &imgs[0].1;
+            shape = (f.width(), f.height(), f.channels());
+            btf = Some(Btf::zeros(shape.0, shape.1, shape.2, views.clone(), lights.clone(), opts.budget_bytes)?);
+        }
+        for ((_, img), (_, it, _)) in imgs.iter().zip(&raw) {
+            if (img.width(), img.height(), img.channels()) != shape {
+                return Err(FormatError::invalid(
+                    format!("{what}: {}", it.name),
+                    format!(
+                        "{} x {} x {} differs from the first image's {} x {} x {}",
+                        img.width(),
+                        img.height(),
+                        img.channels(),
+                        shape.0,
+                        shape.1,
+                        shape.2
+                    ),
+                ));
+            }
+        }
+        let b = btf.as_mut().unwrap();
+        let (t, c, a) = (b.texels(), shape.2, nv * nl);
+        b.data_mut().par_chunks_mut(a).enumerate().for_each(|(ct, row)| {
+            let (ch, j) = (ct / t, ct % t);
+            for (r, img) in &imgs {
+                row[*r] = img.data()[j * c + ch];
+            }
+        });
+    }
+    Ok(btf.unwrap())
+}
+
+fn named_items(names: &[String], what: &str) -> Result<Vec<Item>, FormatError> {
+    let mut items = Vec::new();
+    for (index, name) in names.iter().enumerate() {
+        if let Some(a) = parse_name(name) {
+            let a = a.map_err(|e| FormatError::invalid(what, e.to_string()))?;
+            items.push(Item {
+                index,
+                name: name.clone(),
+                light: Direction::new(a[0] as f64, a[1] as f64),
+                view: Direction::new(a[2] as f64, a[3] as f64),
+            });
+        }
+    }
+    Ok(items)
+}
+
+fn open_zip(path: &Path) -> Result<zip::ZipArchive<std::io::BufReader<std::fs::File>>, FormatError> {
+    let f = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;
+    zip::ZipArchive::new(std::io::BufReader::new(f)).map_err(|e| FormatError::Zip(format!("{}: {e}", path.display())))
+}
+
+/// Names of a zip archive's entries (directories excluded), in entry order.
+pub(crate) fn zip_names(path: &Path) -> Result<Vec<String>, FormatError> {
+    let z = open_zip(path)?;
+    Ok(z.file_names().map(String::from).collect::<Vec<_>>()).map(|mut v| {
+        // file_names() is in hash order; sort for determinism of errors
+        v.sort();
+        v
+    })
+}
+
+/// Reads a UBO2003/ATRIUM (JPEG/PNG/HDR) or UTIA (PNG/EXR) zip archive.
+pub fn read_angle_archive(path: &Path, opts: &ArchiveOptions) -> Result<Btf, FormatError> {
+    let what = path.display().to_string();
+    let mut z = open_zip(path)?;
+    let mut names = Vec::with_capacity(z.len());
+    for i in 0..z.len() {
+        let e = z.by_index_raw(i).map_err(|e| FormatError::Zip(e.to_string()))?;
+        names.push(if e.is_dir() { String::new() } else { e.name().to_string() });
+    }
+    let items = named_items(&names, &what)?;
+    assemble(Source::Zip(z), items, &what, opts)
+}
+
+/// Image files of a directory (not recursive), sorted by name.
+pub(crate) fn dir_files(dir: &Path) -> Result<Vec<PathBuf>, FormatError> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| FormatError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+/// Reads a directory laid out like the UTIA database (or an unpacked UBO
+/// archive): image files named by their angles.
+pub fn read_angle_dir(dir: &Path, opts: &ArchiveOptions) -> Result<Btf, FormatError> {
+    let files = dir_files(dir)?;
+    let names: Vec<String> =
+        files.iter().map(|p| p.file_name().unwrap_or_default().to_string_lossy().into_owned()).collect();
+    let what = dir.display().to_string();
+    let items = named_items(&names, &what)?;
+    assemble(Source::Files(files), items, &what, opts)
+}
+
+/// One image of a stack: a file (relative to the manifest) and its directions.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StackEntry {
+    pub file: String,
+    pub view: Direction,
+    pub light: Direction,
+}
+
+/// The manifest of an image stack (a RON file beside the images):
+///
+/// ```ron
+/// (
+///     // optional: override ArchiveOptions' sRGB decoding of 8-bit images
+///     srgb_8bit: Some(false),
+///     images: [
+///         (file: "v000_l000.exr", view: (theta_deg: 0.0, phi_deg: 0.0), light: (theta_deg: 0.0, phi_deg: 0.0)),
+///         (file: "v000_l001.exr", view: (theta_deg: 0.0, phi_deg: 0.0), light: (theta_deg: 15.0, phi_deg: 60.0)),
+///     ],
+/// )
+/// ```
+///
+/// Views and lights are the distinct directions of the entries, ordered
+/// ring by ring (theta, then phi); every combination must appear once.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StackManifest {
+    #[serde(default)]
+    pub srgb_8bit: Option<bool>,
+    pub images: Vec<StackEntry>,
+}
+
+/// Reads an image stack from its manifest.
+pub fn read_image_stack(manifest: &Path, opts: &ArchiveOptions) -> Result<Btf, FormatError> {
+    let text = std::fs::read_to_string(manifest).map_err(|e| FormatError::io(manifest, e))?;
+    let m: StackManifest =
+        ron::from_str(&text).map_err(|e| FormatError::invalid(manifest.display().to_string(), e.to_string()))?;
+    let base = manifest.parent().unwrap_or(Path::new("."));
+    let mut opts = opts.clone();
+    if let Some(s) = m.srgb_8bit {
+        opts.read.srgb_8bit = s;
+    }
+    let files: Vec<PathBuf> = m.images.iter().map(|e| base.join(&e.file)).collect();
+    let items = m
+        .images
+        .iter()
+        .enumerate()
+        .map(|(index, e)| Item { index, name: e.file.clone(), view: e.view, light: e.light })
+        .collect();
+    assemble(Source::Files(files), items, &manifest.display().to_string(), &opts)
+}
+
+/// File format of written stacks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StackFormat {
+    /// f32 EXR: exact.
+    Exr,
+    /// 16-bit linear PNG: values clamped to [0, 1], quantised to 1/65535.
+    Png16,
+    /// 8-bit sRGB PNG: clamped, sRGB-encoded, quantised (previews only).
+    Png8,
+}
+
+/// Writes every image of `btf` into `dir` as `v{view}_l{light}` files plus
+/// `manifest.ron`, and returns the manifest path. Each image is encoded into
+/// memory first; nothing is written if an encoding fails.
+pub fn write_image_stack(dir: &Path, btf: &Btf, format: StackFormat) -> Result<PathBuf, FormatError> {
+    let (ext, png) = match format {
+        StackFormat::Exr => ("exr", None),
+        StackFormat::Png16 => ("png", Some(PngOptions::linear16())),
+        StackFormat::Png8 => ("png", Some(PngOptions::default())),
+    };
+    let mut files = Vec::new();
+    let mut images = Vec::new();
+    for v in 0..btf.views().len() {
+        for l in 0..btf.lights().len() {
+            let file = format!("v{v:03}_l{l:03}.{ext}");
+            let img = btf.image(v, l);
+            let bytes = match &png {
+                None => encode_exr(&img)?,
+                Some(o) => encode_png(&img, o)?,
+            };
+            images.push(StackEntry {
+                file: file.clone(),
+                view: btf.views().direction(v),
+                light: btf.lights().direction(l),
+            });
+            files.push((file, bytes));
+        }
+    }
+    let manifest = StackManifest { srgb_8bit: Some(format == StackFormat::Png8), images };
+    let text = ron::ser::to_string_pretty(&manifest, ron::ser::PrettyConfig::default())
+        .map_err(|e| FormatError::invalid("stack manifest", e.to_string()))?;
+    std::fs::create_dir_all(dir).map_err(|e| FormatError::io(dir, e))?;
+    for (f, b) in files {
+        super::write_file(&dir.join(f), &b)?;
+    }
+    let path = dir.join("manifest.ron");
+    super::write_file(&path, text.as_bytes())?;
+    Ok(path)
+}
