@@ -8,6 +8,7 @@ pub mod align;
 pub mod btf;
 pub mod decorrelate;
 pub mod factorize;
+pub mod formats;
 pub mod image;
 pub mod linalg;
 pub mod render;
