@@ -27,8 +27,10 @@ pub type Rgb = [f64; 3];
 pub enum Brdf {
     /// `f = albedo / pi` (diffuse). Albedo in [0, 1] keeps energy.
     Lambertian { albedo: Rgb },
-    /// Energy-normalised Blinn-Phong lobe (specular):
-    /// `f = specular (exponent + 8) / (8 pi) (n.h)^exponent`, `exponent >= 0`.
+    /// Blinn-Phong lobe (specular) with the usual approximate energy
+    /// normalisation: `f = specular (exponent + 8) / (8 pi) (n.h)^exponent`,
+    /// `exponent >= 0`; its directional albedo stays within a few percent of
+    /// `specular` (up to about 4 % above it near normal incidence).
     BlinnPhong { specular: Rgb, exponent: f64 },
     /// Ward's (1992) elliptical Gaussian lobe (specular):
     /// `f = specular / (4 pi ax ay sqrt(cos_i cos_o)) exp(-((h_x/ax)^2 + (h_y/ay)^2) / h_z^2)`,
@@ -263,15 +265,17 @@ mod tests {
     fn energy_normalised_models_do_not_create_energy() {
         // Specular colour 1 is the worst case for every lobe; quadrature error is
         // far below the margin for these roughnesses.
+        // Blinn-Phong's (n+8)/(8 pi) factor is an approximation that overshoots
+        // by a few percent near normal incidence; the others conserve energy.
         let lobes = [
-            Brdf::BlinnPhong { specular: [1.0; 3], exponent: 40.0 },
-            Brdf::Ggx { specular: [1.0; 3], roughness: 0.35 },
-            Brdf::AshikhminShirley { diffuse: [1.0; 3], specular: [0.05; 3], nu: 10.0, nv: 20.0 },
+            (Brdf::BlinnPhong { specular: [1.0; 3], exponent: 40.0 }, 1.05),
+            (Brdf::Ggx { specular: [1.0; 3], roughness: 0.35 }, 1.002),
+            (Brdf::AshikhminShirley { diffuse: [1.0; 3], specular: [0.05; 3], nu: 10.0, nv: 20.0 }, 1.002),
         ];
-        for b in lobes {
+        for (b, limit) in lobes {
             for theta in [0.0, 30.0, 60.0] {
                 let a = directional_albedo(&b, Direction::new(theta, 0.0).vector(), 0);
-                assert!(a > 0.05 && a < 1.02, "{b:?} at {theta}: {a}");
+                assert!(a > 0.05 && a < limit, "{b:?} at {theta}: {a}");
             }
         }
     }

@@ -186,9 +186,12 @@ fn shadows_appear_only_where_the_height_field_occludes_the_light() {
                     }
                     let wl = lights.vector(li);
                     let gl = [wl[0], -wl[1], wl[2]];
-                    // Minimum clearance of the light ray above the surface.
+                    // Minimum clearance of the light ray above the surface, from one
+                    // texel of horizontal travel on (the ground within that is flat,
+                    // so it cannot occlude; nearer, the clearance tends to 0).
                     let mut clearance = f64::INFINITY;
-                    let mut t = dstep;
+                    let sin = (1.0 - gl[2] * gl[2]).sqrt();
+                    let mut t = if sin > 0.0 { 1.0 / sin } else { f64::INFINITY };
                     while z + t * gl[2] <= hi + 0.01 && gl[2] < 0.9999 {
                         let c = z + t * gl[2] - bilinear(&hs, w, h, u + t * gl[0], v + t * gl[1]);
                         clearance = clearance.min(c);
@@ -252,7 +255,8 @@ fn visible_points_move_as_parallax_predicts_on_a_step() {
     let hs: Vec<f64> = surface.field().data().to_vec();
     // Mean height is the reference plane: band at +2, ground at -2.
     assert!((hs[10] - 2.0).abs() < 1e-12 && (hs[2] + 2.0).abs() < 1e-12);
-    for theta_deg in [30.0f64, 45.0, 60.0] {
+    // Angles whose tangents keep rays off exact grazing contacts with the band's corners.
+    for theta_deg in [33.0f64, 47.0, 61.0] {
         let theta = theta_deg.to_radians();
         for (phi, plus) in [(0.0, true), (180.0, false)] {
             let view = Direction::new(theta_deg, phi).vector();
