@@ -46,15 +46,25 @@ fn main() {
     let (views, lights) = (Sampling::bonn81(), Sampling::bonn81());
     let inputs = SynthInputs { height: &height, tangents: None, albedo: None };
     println!("threads: {}", rayon::current_num_threads());
+    let mut fast = p.clone();
+    fast.fast_shadows = true;
+    let t = Instant::now();
+    let out_fast = synthesize(&inputs, &views, &lights, &fast).expect("synthesis");
+    let secs_fast = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let out = synthesize(&inputs, &views, &lights, &p).expect("synthesis");
     let secs = t.elapsed().as_secs_f64();
-    println!(
-        "synth: {size}x{size} texels x {}x{} directions x 3 channels, depth {depth}: {secs:.2} s ({:.1} Msamples/s)",
-        views.len(),
-        lights.len(),
-        out.btf.data().len() as f64 / secs / 1e6
-    );
+    for (mode, s) in [("exact shadows", secs), ("fast_shadows", secs_fast)] {
+        println!(
+            "synth ({mode}): {size}x{size} texels x {}x{} directions x 3 channels, depth {depth}: {s:.2} s ({:.1} Msamples/s)",
+            views.len(),
+            lights.len(),
+            out.btf.data().len() as f64 / s / 1e6
+        );
+    }
+    let differ = out.btf.data().iter().zip(out_fast.btf.data()).filter(|(a, b)| a != b).count();
+    println!("fast_shadows differs from exact in {differ} of {} samples", out.btf.data().len());
+    drop(out_fast);
     let shadowed = out.btf.data().iter().filter(|&&x| x == 0.0).count() as f64 / out.btf.data().len() as f64;
     println!("zero samples (shadow, masking, below horizon): {:.1}%", 100.0 * shadowed);
 

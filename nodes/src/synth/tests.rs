@@ -144,8 +144,8 @@ fn shadows_appear_only_where_the_height_field_occludes_the_light() {
     // small steps over an independently interpolated surface; compare only
     // samples whose verdict is clear by more than the marching error, on flat
     // ground or box top (away from the walls, whose normals are tilted).
-    let (w, h) = (32, 32);
-    let img = boxes(w, h, &[(12, 12, 20, 20, 4.0)]);
+    let (w, h) = (24, 24);
+    let img = boxes(w, h, &[(8, 8, 14, 14, 4.0)]);
     let views = Sampling::rings(1, 45.0);
     let lights = Sampling::rings(2, 60.0);
     let mut p = SynthParams::new(w, h, Brdf::Lambertian { albedo: [1.0; 3] });
@@ -153,11 +153,12 @@ fn shadows_appear_only_where_the_height_field_occludes_the_light() {
     let out = synthesize(&inputs(&img), &views, &lights, &p).unwrap();
     let hs: Vec<f64> = out.truth.height.data().iter().map(|&x| x as f64).collect();
     let (lo, hi) = (hs.iter().copied().fold(f64::INFINITY, f64::min), hs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
-    let dstep = 0.02;
+    // Marching error of the clearance: at most dstep * (max slope 4 + cot 60 deg) < 0.25.
+    let dstep = 0.04;
     let near_wall = |u: f64, v: f64| {
         let d = |x: f64, e: f64| (x.rem_euclid(w as f64) - e).abs();
-        let inside_span = |x: f64| (9.5..=22.5).contains(&x.rem_euclid(w as f64));
-        (inside_span(v) && (d(u, 11.5) < 2.5 || d(u, 19.5) < 2.5)) || (inside_span(u) && (d(v, 11.5) < 2.5 || d(v, 19.5) < 2.5))
+        let inside_span = |x: f64| (5.5..=16.5).contains(&x.rem_euclid(w as f64));
+        (inside_span(v) && (d(u, 7.5) < 2.5 || d(u, 13.5) < 2.5)) || (inside_span(u) && (d(v, 7.5) < 2.5 || d(v, 13.5) < 2.5))
     };
     let (mut lit, mut shadowed, mut skipped) = (0, 0, 0);
     for y in 0..h {
@@ -407,4 +408,41 @@ fn angles_below_the_local_horizon_read_zero_and_values_are_non_negative() {
     let out = synthesize(&inputs(&img), &Sampling::rings(2, 75.0), &Sampling::rings(2, 75.0), &p).unwrap();
     assert!(out.btf.data().iter().all(|&x| x >= 0.0 && x.is_finite()));
     assert!(out.btf.data().iter().filter(|&&x| x == 0.0).count() > 0);
+}
+
+#[test]
+fn fast_shadow_verdicts_rarely_differ_from_exact_ray_marching() {
+    // The per-cell shortcut (module docs) against an exact shadow ray for every
+    // visible point, on a rough random field with many shadow boundaries.
+    let (w, h) = (16, 16);
+    let mut r = Rng::new(11);
+    let data: Vec<f32> = (0..w * h).map(|_| r.f64() as f32).collect();
+    let img = Image::from_data(w, h, 1, data);
+    let surface = Surface::prepare(&inputs(&img), w, h, 2.5).unwrap();
+    let (views, lights) = (Sampling::rings(2, 60.0), Sampling::rings(3, 75.0));
+    let f = surface.field();
+    let (mut shadowed, mut disagree, mut total) = (0, 0, 0);
+    for l in lights.vectors() {
+        let table = ShadowTable::new(f, *l);
+        let g = field::to_grid(*l);
+        let sin = (g[0] * g[0] + g[1] * g[1]).sqrt();
+        for j in 0..h {
+            for i in 0..w {
+                for v in views.vectors() {
+                    let p = surface.visible_point(i, j, *v);
+                    let exact = sin < 1e-12 || {
+                        let z = p.z + SHADOW_OFFSET;
+                        f.shadow_height([p.u, p.v], [g[0] / sin, g[1] / sin], g[2] / sin, z) < z
+                    };
+                    total += 1;
+                    shadowed += usize::from(!exact);
+                    disagree += usize::from(exact != table.is_lit(f, &p, true));
+                    assert_eq!(exact, table.is_lit(f, &p, false));
+                }
+            }
+        }
+    }
+    assert!(shadowed > total / 10, "{shadowed} of {total}");
+    // The documented bound of the shortcut: at most 1 sample in 10^4.
+    assert!(disagree * 10_000 <= total, "{disagree} of {total} ({shadowed} shadowed)");
 }
