@@ -135,10 +135,7 @@ fn bilinear(hs: &[f64], w: usize, h: usize, u: f64, v: f64) -> f64 {
     let at = |i: f64, j: f64| hs[(j.rem_euclid(h as f64) as usize) * w + i.rem_euclid(w as f64) as usize];
     let (i, j) = (u.floor(), v.floor());
     let (a, b) = (u - i, v - j);
-    at(i, j) * (1.0 - a) * (1.0 - b)
-        + at(i + 1.0, j) * a * (1.0 - b)
-        + at(i, j + 1.0) * (1.0 - a) * b
-        + at(i + 1.0, j + 1.0) * a * b
+    at(i, j) * (1.0 - a) * (1.0 - b) + at(i + 1.0, j) * a * (1.0 - b) + at(i, j + 1.0) * (1.0 - a) * b + at(i + 1.0, j + 1.0) * a * b
 }
 
 #[test]
@@ -147,22 +144,21 @@ fn shadows_appear_only_where_the_height_field_occludes_the_light() {
     // small steps over an independently interpolated surface; compare only
     // samples whose verdict is clear by more than the marching error, on flat
     // ground or box top (away from the walls, whose normals are tilted).
-    let (w, h) = (32, 32);
-    let img = boxes(w, h, &[(12, 12, 20, 20, 4.0)]);
+    let (w, h) = (24, 24);
+    let img = boxes(w, h, &[(8, 8, 14, 14, 4.0)]);
     let views = Sampling::rings(1, 45.0);
     let lights = Sampling::rings(2, 60.0);
     let mut p = SynthParams::new(w, h, Brdf::Lambertian { albedo: [1.0; 3] });
     p.flat = false;
     let out = synthesize(&inputs(&img), &views, &lights, &p).unwrap();
     let hs: Vec<f64> = out.truth.height.data().iter().map(|&x| x as f64).collect();
-    let (lo, hi) =
-        (hs.iter().copied().fold(f64::INFINITY, f64::min), hs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
-    let dstep = 0.02;
+    let (lo, hi) = (hs.iter().copied().fold(f64::INFINITY, f64::min), hs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    // Marching error of the clearance: at most dstep * (max slope 4 + cot 60 deg) < 0.25.
+    let dstep = 0.04;
     let near_wall = |u: f64, v: f64| {
         let d = |x: f64, e: f64| (x.rem_euclid(w as f64) - e).abs();
-        let inside_span = |x: f64| (9.5..=22.5).contains(&x.rem_euclid(w as f64));
-        (inside_span(v) && (d(u, 11.5) < 2.5 || d(u, 19.5) < 2.5))
-            || (inside_span(u) && (d(v, 11.5) < 2.5 || d(v, 19.5) < 2.5))
+        let inside_span = |x: f64| (5.5..=16.5).contains(&x.rem_euclid(w as f64));
+        (inside_span(v) && (d(u, 7.5) < 2.5 || d(u, 13.5) < 2.5)) || (inside_span(u) && (d(v, 7.5) < 2.5 || d(v, 13.5) < 2.5))
     };
     let (mut lit, mut shadowed, mut skipped) = (0, 0, 0);
     for y in 0..h {
@@ -191,9 +187,12 @@ fn shadows_appear_only_where_the_height_field_occludes_the_light() {
                     }
                     let wl = lights.vector(li);
                     let gl = [wl[0], -wl[1], wl[2]];
-                    // Minimum clearance of the light ray above the surface.
+                    // Minimum clearance of the light ray above the surface, from one
+                    // texel of horizontal travel on (the ground within that is flat,
+                    // so it cannot occlude; nearer, the clearance tends to 0).
                     let mut clearance = f64::INFINITY;
-                    let mut t = dstep;
+                    let sin = (1.0 - gl[2] * gl[2]).sqrt();
+                    let mut t = if sin > 0.0 { 1.0 / sin } else { f64::INFINITY };
                     while z + t * gl[2] <= hi + 0.01 && gl[2] < 0.9999 {
                         let c = z + t * gl[2] - bilinear(&hs, w, h, u + t * gl[0], v + t * gl[1]);
                         clearance = clearance.min(c);
@@ -257,7 +256,8 @@ fn visible_points_move_as_parallax_predicts_on_a_step() {
     let hs: Vec<f64> = surface.field().data().to_vec();
     // Mean height is the reference plane: band at +2, ground at -2.
     assert!((hs[10] - 2.0).abs() < 1e-12 && (hs[2] + 2.0).abs() < 1e-12);
-    for theta_deg in [30.0f64, 45.0, 60.0] {
+    // Angles whose tangents keep rays off exact grazing contacts with the band's corners.
+    for theta_deg in [33.0f64, 47.0, 61.0] {
         let theta = theta_deg.to_radians();
         for (phi, plus) in [(0.0, true), (180.0, false)] {
             let view = Direction::new(theta_deg, phi).vector();
@@ -266,10 +266,7 @@ fn visible_points_move_as_parallax_predicts_on_a_step() {
                 let p = surface.visible_point(x, 1, view);
                 let (u, z) = row_hit(&hs, w, 1, x, theta, plus);
                 let du = p.u.rem_euclid(w as f64) - u.rem_euclid(w as f64);
-                assert!(
-                    du.abs() < 1e-9 && (p.z - z).abs() < 1e-9 && (p.v - 1.0).abs() < 1e-9,
-                    "{theta_deg} {phi} x{x}: {p:?} {u} {z}"
-                );
+                assert!(du.abs() < 1e-9 && (p.z - z).abs() < 1e-9 && (p.v - 1.0).abs() < 1e-9, "{theta_deg} {phi} x{x}: {p:?} {u} {z}");
                 // Off the walls the shift is the plain parallax z tan(theta) towards the viewer.
                 if (z.abs() - 2.0).abs() < 1e-12 {
                     let sign = if plus { 1.0 } else { -1.0 };
@@ -300,10 +297,8 @@ fn a_tangent_angle_rotates_the_brdf_about_the_normal() {
     let mut tang = Image::zeros(w, h, 1);
     tang.data_mut().iter_mut().for_each(|t| *t = (a_deg as f64).to_radians() as f32);
     let base = Sampling::rings(2, 60.0);
-    let rotated = Sampling::custom(
-        "rot",
-        base.directions().iter().map(|d| Direction::new(d.theta_deg, d.phi_deg - a_deg)).collect(),
-    );
+    let rotated =
+        Sampling::custom("rot", base.directions().iter().map(|d| Direction::new(d.theta_deg, d.phi_deg - a_deg)).collect());
     let brdf = Brdf::AshikhminShirley { diffuse: [0.2; 3], specular: [0.1; 3], nu: 5.0, nv: 300.0 };
     let mut p = SynthParams::new(w, h, brdf);
     p.flat = false;
@@ -384,10 +379,7 @@ fn bad_inputs_are_reported_with_their_numbers() {
     assert!(matches!(synthesize(&bad_albedo, &s, &s, &p), Err(SynthError::MapSize { map: "albedo", width: 3, .. })));
     let mut nan = img.clone();
     nan.set(2, 1, 0, f32::NAN);
-    assert_eq!(
-        synthesize(&inputs(&nan), &s, &s, &p).unwrap_err(),
-        SynthError::NonFinite { map: "height", x: 2, y: 1, channel: 0 }
-    );
+    assert_eq!(synthesize(&inputs(&nan), &s, &s, &p).unwrap_err(), SynthError::NonFinite { map: "height", x: 2, y: 1, channel: 0 });
     let grazing = Sampling::custom("g", vec![Direction::new(90.0, 0.0)]);
     assert!(matches!(synthesize(&inputs(&img), &grazing, &s, &p), Err(SynthError::Direction { axis: "view", .. })));
     let mut q = p.clone();
@@ -402,12 +394,9 @@ fn bad_inputs_are_reported_with_their_numbers() {
 
 #[test]
 fn params_parse_from_ron_with_defaults() {
-    let p: SynthParams =
-        ron::from_str("(width: 64, height: 32, depth: 4.0, brdf: Lambertian(albedo: (0.8, 0.7, 0.6)))").unwrap();
+    let p: SynthParams = ron::from_str("(width: 64, height: 32, depth: 4.0, brdf: Lambertian(albedo: (0.8, 0.7, 0.6)))").unwrap();
     assert_eq!(p, SynthParams { depth: 4.0, ..SynthParams::new(64, 32, Brdf::Lambertian { albedo: [0.8, 0.7, 0.6] }) });
-    assert!(
-        ron::from_str::<SynthParams>("(width: 1, height: 1, brdf: Lambertian(albedo: (1, 1, 1)), dept: 2.0)").is_err()
-    );
+    assert!(ron::from_str::<SynthParams>("(width: 1, height: 1, brdf: Lambertian(albedo: (1, 1, 1)), dept: 2.0)").is_err());
 }
 
 #[test]
@@ -419,4 +408,41 @@ fn angles_below_the_local_horizon_read_zero_and_values_are_non_negative() {
     let out = synthesize(&inputs(&img), &Sampling::rings(2, 75.0), &Sampling::rings(2, 75.0), &p).unwrap();
     assert!(out.btf.data().iter().all(|&x| x >= 0.0 && x.is_finite()));
     assert!(out.btf.data().iter().filter(|&&x| x == 0.0).count() > 0);
+}
+
+#[test]
+fn fast_shadow_verdicts_rarely_differ_from_exact_ray_marching() {
+    // The per-cell shortcut (module docs) against an exact shadow ray for every
+    // visible point, on a rough random field with many shadow boundaries.
+    let (w, h) = (16, 16);
+    let mut r = Rng::new(11);
+    let data: Vec<f32> = (0..w * h).map(|_| r.f64() as f32).collect();
+    let img = Image::from_data(w, h, 1, data);
+    let surface = Surface::prepare(&inputs(&img), w, h, 2.5).unwrap();
+    let (views, lights) = (Sampling::rings(2, 60.0), Sampling::rings(3, 75.0));
+    let f = surface.field();
+    let (mut shadowed, mut disagree, mut total) = (0, 0, 0);
+    for l in lights.vectors() {
+        let table = ShadowTable::new(f, *l);
+        let g = field::to_grid(*l);
+        let sin = (g[0] * g[0] + g[1] * g[1]).sqrt();
+        for j in 0..h {
+            for i in 0..w {
+                for v in views.vectors() {
+                    let p = surface.visible_point(i, j, *v);
+                    let exact = sin < 1e-12 || {
+                        let z = p.z + SHADOW_OFFSET;
+                        f.shadow_height([p.u, p.v], [g[0] / sin, g[1] / sin], g[2] / sin, z) < z
+                    };
+                    total += 1;
+                    shadowed += usize::from(!exact);
+                    disagree += usize::from(exact != table.is_lit(f, &p, true));
+                    assert_eq!(exact, table.is_lit(f, &p, false));
+                }
+            }
+        }
+    }
+    assert!(shadowed > total / 10, "{shadowed} of {total}");
+    // The documented bound of the shortcut: at most 1 sample in 10^4.
+    assert!(disagree * 10_000 <= total, "{disagree} of {total} ({shadowed} shadowed)");
 }
