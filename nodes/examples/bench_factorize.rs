@@ -121,7 +121,11 @@ fn main() {
         let t0 = Instant::now();
         let t = truncated_svd(&a, k, Solver::EmPca { iterations: 6 }, 7).unwrap();
         let secs = t0.elapsed().as_secs_f64();
-        println!("meso EM-PCA 6 its: {secs:.2} s ({:.2}x), residual {:.4}", secs / py_t, residual(&a, &t.u, &t.s, &t.w));
+        println!(
+            "meso EM-PCA 6 its: {secs:.2} s ({:.2}x), residual {:.4}",
+            secs / py_t,
+            residual(&a, &t.u, &t.s, &t.w)
+        );
         let _ = std::fs::remove_file(&mpath);
     }
 
@@ -141,7 +145,11 @@ fn main() {
         let secs = t0.elapsed().as_secs_f64();
         let rec = reconstruct(&t);
         let e = x.data.iter().zip(&rec).map(|(a, b)| (*a as f64 - *b as f64).powi(2)).sum::<f64>().sqrt();
-        println!("meso tucker_als ({} sweeps): {secs:.2} s ({:.2}x tensorly), residual {e:.4}", t.iterations, secs / py_t);
+        println!(
+            "meso tucker_als ({} sweeps): {secs:.2} s ({:.2}x tensorly), residual {e:.4}",
+            t.iterations,
+            secs / py_t
+        );
         let _ = std::fs::remove_file(&tpath);
     }
 
@@ -193,6 +201,9 @@ fn main() {
             f.decode(p[0], p[1], p[2], p[3], &mut px);
             sink += px[0];
         }
-        println!("random-access decode: {:.1} ns per texel (3 channels) [{sink:.1}]", t0.elapsed().as_nanos() as f64 / picks.len() as f64);
+        println!(
+            "random-access decode: {:.1} ns per texel (3 channels) [{sink:.1}]",
+            t0.elapsed().as_nanos() as f64 / picks.len() as f64
+        );
     }
 }

@@ -9,7 +9,7 @@ pub mod rng;
 
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;
-pub mod values;
 pub mod decorrelate;
 pub mod factorize;
 pub mod linalg;
+pub mod values;

@@ -26,7 +26,7 @@ m = V * L
 # three materials, interleaved texel by texel, each near a 3-D affine subspace
 A = np.zeros((n, m))
 for c in range(3):
-    mean = rng.normal(size=m) * 2 + 3 * c
+    mean = rng.normal(size=m) * 2 + 8 * c
     basis = rng.normal(size=(3, m)) * np.array([[3.0], [1.5], [0.7]])
     rows = np.arange(c, n, 3)
     coef = rng.normal(size=(len(rows), 3))

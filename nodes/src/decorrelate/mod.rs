@@ -271,7 +271,7 @@ mod tests {
         let mut r = Rng::new(2);
         let n = b.texels() * b.angular();
         for i in 0..n {
-            let lum = r.f64() as f32;
+            let lum = 0.05 + r.f64() as f32;
             let d = b.data_mut();
             d[i] = 0.9 * lum + 0.01 * r.normal() as f32;
             d[n + i] = 0.7 * lum + 0.01 * r.normal() as f32;
@@ -311,6 +311,9 @@ mod tests {
             DecorrelateError::NeedsRgb { model: ColourModel::Pca, channels: 1 }
         );
         b.set(0, 1, 1, 0, 0, f32::INFINITY);
-        assert!(matches!(decorrelate(&b, ColourModel::Rgb), Err(DecorrelateError::Btf(BtfError::NonFinite { x: 1, y: 1, .. }))));
+        assert!(matches!(
+            decorrelate(&b, ColourModel::Rgb),
+            Err(DecorrelateError::Btf(BtfError::NonFinite { x: 1, y: 1, .. }))
+        ));
     }
 }

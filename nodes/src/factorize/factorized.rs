@@ -115,8 +115,9 @@ impl ChannelBlocks {
         let s = &blk.spatial[self.row_local[j] as usize * k..][..k];
         let a = &blk.angular[self.col_local[r] as usize * k..][..k];
         let mut acc = 0.0f32;
+        // same operations and order as the image path (s * (scale * a))
         for t in 0..k {
-            acc += blk.scale[t] * s[t] * a[t];
+            acc += s[t] * (blk.scale[t] * a[t]);
         }
         acc
     }
@@ -308,8 +309,9 @@ impl Factorized {
                         chans.iter().map(|cb| (cb.col_label[r] as usize, cb.column_vectors(r))).collect()
                     })
                     .collect();
-                let chunks: Vec<(usize, usize)> =
-                    (0..n.div_ceil(DECODE_CHUNK)).map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n))).collect();
+                let chunks: Vec<(usize, usize)> = (0..n.div_ceil(DECODE_CHUNK))
+                    .map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n)))
+                    .collect();
                 let parts: Vec<Vec<f32>> = chunks
                     .par_iter()
                     .map(|&(j0, j1)| {
@@ -339,8 +341,9 @@ impl Factorized {
             Repr::Tucker(chans) => {
                 let gs: Vec<Vec<Vec<f32>>> =
                     pairs.iter().map(|&(v, li)| chans.iter().map(|t| t.contract_angular(v, li)).collect()).collect();
-                let chunks: Vec<(usize, usize)> =
-                    (0..n.div_ceil(DECODE_CHUNK)).map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n))).collect();
+                let chunks: Vec<(usize, usize)> = (0..n.div_ceil(DECODE_CHUNK))
+                    .map(|i| (i * DECODE_CHUNK, ((i + 1) * DECODE_CHUNK).min(n)))
+                    .collect();
                 let parts: Vec<Vec<f32>> = chunks
                     .par_iter()
                     .map(|&(j0, j1)| {

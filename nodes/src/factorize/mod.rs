@@ -19,12 +19,9 @@ mod metrics;
 pub mod stream;
 mod tensor;
 
-
-
 pub use factorized::{local_indices, to_half, Block, ChannelBlocks, ChannelTucker, Factorized, Repr};
 pub use metrics::{evaluate, rmse, EvalOptions};
 pub use tensor::{Arrangement, TUCKER_TOL};
-
 
 use crate::decorrelate::{ColourTransform, Decorrelated};
 use crate::linalg::cluster::{kmeans, local_pca};
@@ -72,14 +69,24 @@ pub enum Partition {
 /// The factorization method.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Method {
-    Global { rank: Rank },
+    Global {
+        rank: Rank,
+    },
     /// Block-wise SVD; both partitions clustered is co-clustering by
     /// independent row and column clusterings (their product partition).
-    Blocks { rows: Partition, cols: Partition, rank: usize },
+    Blocks {
+        rows: Partition,
+        cols: Partition,
+        rank: usize,
+    },
     /// Tucker-ALS with one rank per mode: 3 for `Texels`, 4 for `Image`
     /// (the last two are the view and light ranks; unequal ones are the
     /// dissertation's 'strategic' choice). At most `iterations` ALS sweeps.
-    Tucker { arrangement: Arrangement, ranks: Vec<usize>, iterations: usize },
+    Tucker {
+        arrangement: Arrangement,
+        ranks: Vec<usize>,
+        iterations: usize,
+    },
 }
 
 /// Problems factorizing a BTF.
@@ -110,7 +117,11 @@ pub fn factorize(d: &Decorrelated, params: &FactorizeParams) -> Result<Factorize
 
 /// Factorizes the channels of `btf` (already in the space of `transform`).
 /// Refuses NaN/Inf samples, naming the first one.
-pub fn factorize_btf(btf: &Btf, transform: &ColourTransform, params: &FactorizeParams) -> Result<Factorized, FactorizeError> {
+pub fn factorize_btf(
+    btf: &Btf,
+    transform: &ColourTransform,
+    params: &FactorizeParams,
+) -> Result<Factorized, FactorizeError> {
     btf.check_finite()?;
     assert_eq!(transform.channels, btf.channels(), "transform and BTF channel counts");
     let (n, m) = (btf.texels(), btf.angular());
@@ -140,14 +151,23 @@ pub fn factorize_btf(btf: &Btf, transform: &ColourTransform, params: &FactorizeP
             check_partition("rows", rows)?;
             check_partition("cols", cols)?;
             let chans = (0..btf.channels())
-                .map(|c| factor_blocks(&channel(c), rows, cols, *rank, params.solver, Rng::stream(seed, c as u64).next_u64()))
+                .map(|c| {
+                    factor_blocks(&channel(c), rows, cols, *rank, params.solver, Rng::stream(seed, c as u64).next_u64())
+                })
                 .collect::<Result<Vec<_>, _>>()?;
             (Repr::Blocks(chans), format!("blocks rows={rows:?} cols={cols:?} rb={rank}"))
         }
         Method::Tucker { arrangement, ranks, iterations } => {
             let chans = (0..btf.channels())
                 .map(|c| {
-                    tensor::factor_tucker(btf, c, *arrangement, ranks, *iterations, Rng::stream(seed, c as u64).next_u64())
+                    tensor::factor_tucker(
+                        btf,
+                        c,
+                        *arrangement,
+                        ranks,
+                        *iterations,
+                        Rng::stream(seed, c as u64).next_u64(),
+                    )
                 })
                 .collect::<Result<Vec<_>, _>>()?;
             (Repr::Tucker(chans), format!("tucker {arrangement:?} ranks={ranks:?}"))

@@ -195,7 +195,14 @@ pub fn factorize_stream(
         let t = randomized_svd(&op, params.rank, params.oversample, params.power_iters, seed).map_err(to_err)?;
         chans.push((t, mean));
     }
-    let mut f = global_from_svd(src.width(), src.height(), src.views().clone(), src.lights().clone(), transform.clone(), &chans);
+    let mut f = global_from_svd(
+        src.width(),
+        src.height(),
+        src.views().clone(),
+        src.lights().clone(),
+        transform.clone(),
+        &chans,
+    );
     f.method = format!("global streamed rank={} chunk_rows={chunk}", params.rank);
     Ok(f)
 }
@@ -241,7 +248,8 @@ mod tests {
     fn bad_rows_name_channel_and_texel() {
         let mut b = crate::factorize::tests::synthetic(8, 4, 1, 12);
         b.set(0, 3, 2, 1, 5, f32::INFINITY);
-        let e = factorize_stream(&b, &ColourTransform::identity(1), &StreamParams { rank: 2, ..Default::default() }).unwrap_err();
+        let e = factorize_stream(&b, &ColourTransform::identity(1), &StreamParams { rank: 2, ..Default::default() })
+            .unwrap_err();
         assert!(e.to_string().contains("texel (3, 2), view 1, light 5"), "{e}");
     }
 }

@@ -47,7 +47,11 @@ pub(crate) fn factor_tucker(
         });
     }
     if ranks.contains(&0) {
-        return Err(FactorizeError::Param { name: "ranks", value: format!("{ranks:?}"), reason: "ranks must be at least 1" });
+        return Err(FactorizeError::Param {
+            name: "ranks",
+            value: format!("{ranks:?}"),
+            reason: "ranks must be at least 1",
+        });
     }
     let (n, m) = (btf.texels(), btf.angular());
     let a = btf.channel(c);

@@ -65,7 +65,9 @@ fn global_error_is_within_one_percent_of_eckart_young() {
     let b = synthetic(16, 12, 1, 1);
     let t = ColourTransform::identity(1);
     for k in [2, 5, 9] {
-        for solver in [Solver::Exact, Solver::Randomized { oversample: 10, power_iters: 3 }, Solver::EmPca { iterations: 25 }] {
+        for solver in
+            [Solver::Exact, Solver::Randomized { oversample: 10, power_iters: 3 }, Solver::EmPca { iterations: 25 }]
+        {
             let p = FactorizeParams { solver, ..global(k) };
             let f = factorize_btf(&b, &t, &p).unwrap();
             let (e, rms) = rmse(&b, &f);
@@ -206,7 +208,12 @@ fn dfmf_factors_reproduce_the_decorrelated_samples() {
             for r in [0, 40, m - 1] {
                 let dfmf: f32 = (0..*k).map(|t| u[r * k + t] * sv[j * k + t]).sum();
                 let Repr::Blocks(cb) = &f.repr else { unreachable!() };
-                let own = cb[c].blocks[0].scale.iter().enumerate().map(|(t, s)| s * cb[c].blocks[0].spatial[j * k + t] * cb[c].blocks[0].angular[r * k + t]).sum::<f32>();
+                let own = cb[c].blocks[0]
+                    .scale
+                    .iter()
+                    .enumerate()
+                    .map(|(t, s)| s * cb[c].blocks[0].spatial[j * k + t] * cb[c].blocks[0].angular[r * k + t])
+                    .sum::<f32>();
                 assert!((dfmf - own).abs() < 1e-5 * (1.0 + own.abs()));
             }
         }
@@ -225,7 +232,11 @@ fn regular_blocks_reach_the_per_block_optimum() {
     let t = ColourTransform::identity(1);
     let (n, m, rb) = (192, 133, 3);
     let p = FactorizeParams {
-        method: Method::Blocks { rows: Partition::Regular { count: 4 }, cols: Partition::Regular { count: 3 }, rank: rb },
+        method: Method::Blocks {
+            rows: Partition::Regular { count: 4 },
+            cols: Partition::Regular { count: 3 },
+            rank: rb,
+        },
         solver: Solver::Exact,
         seed: 0,
     };
@@ -237,7 +248,10 @@ fn regular_blocks_reach_the_per_block_optimum() {
         let rows: Vec<usize> = (0..n).filter(|j| j * 4 / n == bi).collect();
         for bj in 0..3 {
             let cols: Vec<usize> = (0..m).filter(|r| r * 3 / m == bj).collect();
-            let mean: Vec<f64> = cols.iter().map(|&r| rows.iter().map(|&j| a[j * m + r] as f64).sum::<f64>() / rows.len() as f64).collect();
+            let mean: Vec<f64> = cols
+                .iter()
+                .map(|&r| rows.iter().map(|&j| a[j * m + r] as f64).sum::<f64>() / rows.len() as f64)
+                .collect();
             let sub = faer::Mat::from_fn(rows.len(), cols.len(), |i, q| a[rows[i] * m + cols[q]] as f64 - mean[q]);
             let s = thin_svd(sub.as_ref()).unwrap().1;
             total += s[rb..].iter().map(|x| x * x).sum::<f64>();
@@ -264,7 +278,11 @@ fn adaptive_partitions_beat_regular_ones_on_mixed_materials() {
     }
     let t = ColourTransform::identity(1);
     let err = |rows: Partition| {
-        let p = FactorizeParams { method: Method::Blocks { rows, cols: Partition::Whole, rank: 2 }, solver: Solver::Exact, seed: 4 };
+        let p = FactorizeParams {
+            method: Method::Blocks { rows, cols: Partition::Whole, rank: 2 },
+            solver: Solver::Exact,
+            seed: 4,
+        };
         rmse(&b, &factorize_btf(&b, &t, &p).unwrap()).1
     };
     let regular = err(Partition::Regular { count: 2 });
@@ -301,7 +319,8 @@ fn stiff_inputs_never_panic_or_give_nan() {
             let mut b = small(6, 5);
             for j in 0..30 {
                 for q in 0..49 {
-                    b.reflectance_mut(0, j)[q] = (j as f32 + 1.0) * (q as f32 * 0.1).sin() + (q as f32) * 0.01 * (j % 3) as f32;
+                    b.reflectance_mut(0, j)[q] =
+                        (j as f32 + 1.0) * (q as f32 * 0.1).sin() + (q as f32) * 0.01 * (j % 3) as f32;
                 }
             }
             b
@@ -321,7 +340,11 @@ fn stiff_inputs_never_panic_or_give_nan() {
             ..global(0)
         },
         FactorizeParams {
-            method: Method::Blocks { rows: Partition::Regular { count: 100 }, cols: Partition::Regular { count: 7 }, rank: 50 },
+            method: Method::Blocks {
+                rows: Partition::Regular { count: 100 },
+                cols: Partition::Regular { count: 7 },
+                rank: 50,
+            },
             ..global(0)
         },
     ];
@@ -350,7 +373,12 @@ fn near_duplicate_singular_values_still_reach_the_optimum() {
     let sv = [10.0, 10.0 * (1.0 - 1e-7), 10.0 * (1.0 - 2e-7), 3.0, 1.0];
     let a = crate::linalg::tests::with_spectrum(120, 133, &sv, 8);
     b.channel_mut(0).copy_from_slice(&a.data);
-    let f = factorize_btf(&b, &ColourTransform::identity(1), &FactorizeParams { solver: Solver::Randomized { oversample: 5, power_iters: 2 }, ..global(2) }).unwrap();
+    let f = factorize_btf(
+        &b,
+        &ColourTransform::identity(1),
+        &FactorizeParams { solver: Solver::Randomized { oversample: 5, power_iters: 2 }, ..global(2) },
+    )
+    .unwrap();
     let (_, rms) = rmse(&b, &f);
     let s = singular_values(&centred(&RowMat::from_data(120, 133, a.data.clone())).0).unwrap();
     let ey = (s[2..].iter().map(|x| x * x).sum::<f64>() / (120.0 * 133.0)).sqrt();
@@ -371,7 +399,8 @@ fn non_finite_input_is_refused_with_its_location() {
 fn reference_case() -> (Btf, std::collections::BTreeMap<String, f64>) {
     let bytes = include_bytes!("../../tests/data/compress/matrix.f32");
     let data: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-    let dirs = |k: usize| Sampling::custom("ref", (0..k).map(|i| crate::Direction::new(10.0 * i as f64, 0.0)).collect());
+    let dirs =
+        |k: usize| Sampling::custom("ref", (0..k).map(|i| crate::Direction::new(10.0 * i as f64, 0.0)).collect());
     let b = Btf::from_data(12, 8, 1, dirs(6), dirs(10), data).unwrap();
     let text = include_str!("../../tests/data/compress/reference.txt");
     let refs = text
@@ -389,12 +418,28 @@ fn block_and_tensor_methods_match_numpy_sklearn_and_tensorly_within_two_percent(
     let cases: Vec<(&str, Method)> = vec![
         ("global_r3", Method::Global { rank: Rank::Fixed(3) }),
         ("global_r6", Method::Global { rank: Rank::Fixed(6) }),
-        ("regular_4x2_rb3", Method::Blocks { rows: Partition::Regular { count: 4 }, cols: Partition::Regular { count: 2 }, rank: 3 }),
-        ("kmeans3_rb2", Method::Blocks { rows: Partition::KMeans { clusters: 3, iterations: 20 }, cols: Partition::Whole, rank: 2 }),
-        ("localpca3_rb1", Method::Blocks { rows: Partition::LocalPca { clusters: 3, iterations: 10 }, cols: Partition::Whole, rank: 1 }),
+        (
+            "regular_4x2_rb3",
+            Method::Blocks { rows: Partition::Regular { count: 4 }, cols: Partition::Regular { count: 2 }, rank: 3 },
+        ),
+        (
+            "kmeans3_rb2",
+            Method::Blocks { rows: Partition::KMeans { clusters: 3, iterations: 20 }, cols: Partition::Whole, rank: 2 },
+        ),
+        (
+            "localpca3_rb1",
+            Method::Blocks {
+                rows: Partition::LocalPca { clusters: 3, iterations: 10 },
+                cols: Partition::Whole,
+                rank: 1,
+            },
+        ),
         ("tucker3_8_3_4", Method::Tucker { arrangement: Arrangement::Texels, ranks: vec![8, 3, 4], iterations: 100 }),
         ("tucker3_12_4_4", Method::Tucker { arrangement: Arrangement::Texels, ranks: vec![12, 4, 4], iterations: 100 }),
-        ("tucker4_6_6_3_4", Method::Tucker { arrangement: Arrangement::Image, ranks: vec![6, 6, 3, 4], iterations: 100 }),
+        (
+            "tucker4_6_6_3_4",
+            Method::Tucker { arrangement: Arrangement::Image, ranks: vec![6, 6, 3, 4], iterations: 100 },
+        ),
     ];
     for (name, method) in cases {
         let f = factorize_btf(&b, &t, &FactorizeParams { method, solver: Solver::Auto, seed: 1 }).unwrap();

@@ -24,9 +24,27 @@ fn dist2(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum()
 }
 
+/// Independent k-means++ starts; the clustering with the lowest total
+/// squared error wins (ties: the earliest start), as scikit-learn's `n_init`.
+pub const KMEANS_RESTARTS: usize = 10;
+
+/// Best of [`KMEANS_RESTARTS`] runs of [`kmeans_once`].
+pub fn kmeans(a: &RowMat, k: usize, iterations: usize, seed: u64) -> Clustering {
+    let mut best: Option<(f64, Clustering)> = None;
+    for r in 0..KMEANS_RESTARTS {
+        let c = kmeans_once(a, k, iterations, Rng::stream(seed, r as u64).next_u64());
+        let centres = means(a, &c.labels, c.clusters);
+        let err: f64 = (0..a.rows).map(|i| dist2(a.row(i), centres.row(c.labels[i] as usize))).sum();
+        if best.as_ref().is_none_or(|(e, _)| err < *e) {
+            best = Some((err, c));
+        }
+    }
+    best.map(|b| b.1).unwrap_or(Clustering { labels: vec![], clusters: 0 })
+}
+
 /// k-means++ seeding then `iterations` Lloyd steps on the rows of `a`.
 /// `k` is clamped to the number of rows.
-pub fn kmeans(a: &RowMat, k: usize, iterations: usize, seed: u64) -> Clustering {
+pub fn kmeans_once(a: &RowMat, k: usize, iterations: usize, seed: u64) -> Clustering {
     let n = a.rows;
     let k = k.clamp(1, n.max(1));
     if n == 0 {
@@ -36,22 +54,35 @@ pub fn kmeans(a: &RowMat, k: usize, iterations: usize, seed: u64) -> Clustering 
     let mut centres = RowMat::zeros(k, a.cols);
     centres.row_mut(0).copy_from_slice(a.row(rng.below(n)));
     let mut best: Vec<f64> = (0..n).into_par_iter().map(|i| dist2(a.row(i), centres.row(0))).collect();
+    // Greedy k-means++ (as scikit-learn): 2 + ln k candidates per step by
+    // D^2 sampling, keep the one that lowers the total potential most.
+    let trials = 2 + (k as f64).ln() as usize;
     for c in 1..k {
         let total: f64 = best.iter().sum();
-        let pick = if total > 0.0 {
-            let t = rng.f64() * total;
-            let mut acc = 0.0;
-            best.iter().position(|d| {
-                acc += d;
-                acc > t
-            })
-            .unwrap_or(n - 1)
-        } else {
-            rng.below(n)
-        };
+        let mut chosen: Option<(f64, usize, Vec<f64>)> = None;
+        for _ in 0..trials {
+            let pick = if total > 0.0 {
+                let t = rng.f64() * total;
+                let mut acc = 0.0;
+                best.iter()
+                    .position(|d| {
+                        acc += d;
+                        acc > t
+                    })
+                    .unwrap_or(n - 1)
+            } else {
+                rng.below(n)
+            };
+            let cand = a.row(pick);
+            let nb: Vec<f64> = best.par_iter().enumerate().map(|(i, b)| b.min(dist2(a.row(i), cand))).collect();
+            let pot: f64 = nb.iter().sum();
+            if chosen.as_ref().is_none_or(|(p, _, _)| pot < *p) {
+                chosen = Some((pot, pick, nb));
+            }
+        }
+        let (_, pick, nb) = chosen.expect("at least one trial");
         centres.row_mut(c).copy_from_slice(&a.row(pick).to_vec());
-        let cr = centres.row(c).to_vec();
-        best.par_iter_mut().enumerate().for_each(|(i, b)| *b = b.min(dist2(a.row(i), &cr)));
+        best = nb;
     }
     let mut labels = vec![0u32; n];
     for _ in 0..iterations.max(1) {
@@ -249,9 +280,8 @@ mod tests {
     #[test]
     fn kmeans_separates_blobs_and_is_thread_independent() {
         let a = blobs();
-        let run = |t: usize| {
-            rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| kmeans(&a, 3, 20, 7))
-        };
+        let run =
+            |t: usize| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| kmeans(&a, 3, 20, 7));
         let c = run(1);
         assert_eq!(c, run(2));
         for i in 0..90 {

@@ -11,10 +11,10 @@ pub mod cluster;
 pub mod tucker;
 
 use crate::rng::Rng;
+use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::matmul;
 use faer::linalg::svd::ComputeSvdVectors;
-use faer::diag::Diag;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
@@ -158,8 +158,15 @@ pub fn sym_eigen(a: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>), LinalgError
         Default::default(),
     );
     let mut buf = MemBuffer::new(scratch);
-    faer::linalg::evd::self_adjoint_evd(a, s.as_mut(), Some(u.as_mut()), Par::Seq, MemStack::new(&mut buf), Default::default())
-        .map_err(|_| LinalgError::EvdNoConvergence { n })?;
+    faer::linalg::evd::self_adjoint_evd(
+        a,
+        s.as_mut(),
+        Some(u.as_mut()),
+        Par::Seq,
+        MemStack::new(&mut buf),
+        Default::default(),
+    )
+    .map_err(|_| LinalgError::EvdNoConvergence { n })?;
     // faer returns ascending eigenvalues; reverse to nonincreasing.
     let vals: Vec<f64> = (0..n).rev().map(|i| s.column_vector()[i]).collect();
     let vecs = Mat::from_fn(n, n, |i, j| u[(i, n - 1 - j)]);
@@ -231,6 +238,10 @@ impl Default for Solver {
     }
 }
 
+/// Singular values below this fraction of the largest are dropped: f32
+/// data cannot resolve them (they are rounding noise of exact low rank).
+pub const RANK_CUTOFF: f64 = 1e-6;
+
 /// Default randomized settings: enough for the 1%-of-optimal error bound on
 /// BTF matrices, whose spectra decay quickly.
 pub const DEFAULT_OVERSAMPLE: usize = 10;
@@ -267,8 +278,12 @@ pub fn truncated_svd(a: &RowMat, k: usize, solver: Solver, seed: u64) -> Result<
 pub fn exact_svd(a: &RowMat, k: usize) -> Result<Truncated, LinalgError> {
     let (u, s, v) = thin_svd(a.to_f64().as_ref())?;
     let smax = s.first().copied().unwrap_or(0.0);
-    let k = s.iter().take(k).take_while(|&&x| x > smax * 1e-12 && x > 0.0).count();
-    Ok(Truncated { u: RowMat::from_f64(u.as_ref().subcols(0, k)), s: s[..k].to_vec(), w: RowMat::from_f64(v.as_ref().subcols(0, k)) })
+    let k = s.iter().take(k).take_while(|&&x| x > smax * RANK_CUTOFF && x > 0.0).count();
+    Ok(Truncated {
+        u: RowMat::from_f64(u.as_ref().subcols(0, k)),
+        s: s[..k].to_vec(),
+        w: RowMat::from_f64(v.as_ref().subcols(0, k)),
+    })
 }
 
 /// A matrix seen only through products, so randomized SVD runs the same on
@@ -328,7 +343,7 @@ pub fn randomized_svd(
     let bt = op.apply_t(q.view())?;
     let (w, s, vb) = thin_svd(bt.to_f64().as_ref())?;
     let smax = s.first().copied().unwrap_or(0.0);
-    let k = s.iter().take(k).take_while(|&&x| x > smax * 1e-12 && x > 0.0).count();
+    let k = s.iter().take(k).take_while(|&&x| x > smax * RANK_CUTOFF && x > 0.0).count();
     let vb32 = RowMat::from_f64(vb.as_ref().subcols(0, k));
     let u = mul(&q, vb32.view());
     Ok(Truncated { u, s: s[..k].to_vec(), w: RowMat::from_f64(w.as_ref().subcols(0, k)) })
@@ -401,11 +416,9 @@ pub(crate) mod tests {
         let a = with_spectrum(700, 520, &s, 5);
         let k = 12;
         let optimal = s[k..].iter().map(|x| x * x).sum::<f64>().sqrt();
-        for solver in [
-            Solver::Randomized { oversample: 10, power_iters: 3 },
-            Solver::EmPca { iterations: 30 },
-            Solver::Exact,
-        ] {
+        for solver in
+            [Solver::Randomized { oversample: 10, power_iters: 3 }, Solver::EmPca { iterations: 30 }, Solver::Exact]
+        {
             let t = truncated_svd(&a, k, solver, 9).unwrap();
             assert_eq!(t.rank(), k);
             let e = residual(&a, &t);

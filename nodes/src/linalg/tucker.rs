@@ -131,7 +131,14 @@ fn project_except(x: &[f32], dims: &[usize], factors: &[RowMat], skip: Option<us
 /// Tucker decomposition with HOSVD initialisation and up to `iterations`
 /// ALS sweeps, stopping early when the core's energy (the fit) improves by
 /// less than `tol` relative. Ranks are clamped to the mode sizes.
-pub fn tucker_als(x: &[f32], dims: &[usize], ranks: &[usize], iterations: usize, tol: f64, seed: u64) -> Result<Tucker, LinalgError> {
+pub fn tucker_als(
+    x: &[f32],
+    dims: &[usize],
+    ranks: &[usize],
+    iterations: usize,
+    tol: f64,
+    seed: u64,
+) -> Result<Tucker, LinalgError> {
     assert_eq!(x.len(), dims.iter().product::<usize>(), "tucker: tensor size");
     assert_eq!(dims.len(), ranks.len(), "tucker: one rank per mode");
     let ranks: Vec<usize> = ranks.iter().zip(dims).map(|(r, d)| (*r).clamp(1, *d)).collect();
@@ -144,7 +151,8 @@ pub fn tucker_als(x: &[f32], dims: &[usize], ranks: &[usize], iterations: usize,
     for it in 0..iterations {
         for k in 0..dims.len() {
             let (y, yd) = project_except(x, dims, &factors, Some(k));
-            factors[k] = leading_vectors(&unfold(&y, &yd, k), ranks[k], seed.wrapping_add((it * dims.len() + k) as u64))?;
+            factors[k] =
+                leading_vectors(&unfold(&y, &yd, k), ranks[k], seed.wrapping_add((it * dims.len() + k) as u64))?;
         }
         done = it + 1;
         let (g, _) = project_except(x, dims, &factors, None);
@@ -194,7 +202,11 @@ mod tests {
             core: (0..12).map(|_| r.normal() as f32).collect(),
             factors: (0..3)
                 .map(|k| {
-                    let m = RowMat::from_data(dims[k], ranks[k], (0..dims[k] * ranks[k]).map(|_| r.normal() as f32).collect());
+                    let m = RowMat::from_data(
+                        dims[k],
+                        ranks[k],
+                        (0..dims[k] * ranks[k]).map(|_| r.normal() as f32).collect(),
+                    );
                     super::super::orthonormalize(&m).unwrap()
                 })
                 .collect(),
