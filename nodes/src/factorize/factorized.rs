@@ -115,8 +115,9 @@ impl ChannelBlocks {
         let s = &blk.spatial[self.row_local[j] as usize * k..][..k];
         let a = &blk.angular[self.col_local[r] as usize * k..][..k];
         let mut acc = 0.0f32;
+        // same operations and order as the image path (s * (scale * a))
         for t in 0..k {
-            acc += blk.scale[t] * s[t] * a[t];
+            acc += s[t] * (blk.scale[t] * a[t]);
         }
         acc
     }

@@ -238,6 +238,10 @@ impl Default for Solver {
     }
 }
 
+/// Singular values below this fraction of the largest are dropped: f32
+/// data cannot resolve them (they are rounding noise of exact low rank).
+pub const RANK_CUTOFF: f64 = 1e-6;
+
 /// Default randomized settings: enough for the 1%-of-optimal error bound on
 /// BTF matrices, whose spectra decay quickly.
 pub const DEFAULT_OVERSAMPLE: usize = 10;
@@ -274,7 +278,7 @@ pub fn truncated_svd(a: &RowMat, k: usize, solver: Solver, seed: u64) -> Result<
 pub fn exact_svd(a: &RowMat, k: usize) -> Result<Truncated, LinalgError> {
     let (u, s, v) = thin_svd(a.to_f64().as_ref())?;
     let smax = s.first().copied().unwrap_or(0.0);
-    let k = s.iter().take(k).take_while(|&&x| x > smax * 1e-12 && x > 0.0).count();
+    let k = s.iter().take(k).take_while(|&&x| x > smax * RANK_CUTOFF && x > 0.0).count();
     Ok(Truncated {
         u: RowMat::from_f64(u.as_ref().subcols(0, k)),
         s: s[..k].to_vec(),
@@ -339,7 +343,7 @@ pub fn randomized_svd(
     let bt = op.apply_t(q.view())?;
     let (w, s, vb) = thin_svd(bt.to_f64().as_ref())?;
     let smax = s.first().copied().unwrap_or(0.0);
-    let k = s.iter().take(k).take_while(|&&x| x > smax * 1e-12 && x > 0.0).count();
+    let k = s.iter().take(k).take_while(|&&x| x > smax * RANK_CUTOFF && x > 0.0).count();
     let vb32 = RowMat::from_f64(vb.as_ref().subcols(0, k));
     let u = mul(&q, vb32.view());
     Ok(Truncated { u, s: s[..k].to_vec(), w: RowMat::from_f64(w.as_ref().subcols(0, k)) })
