@@ -6,6 +6,7 @@
 pub mod adapters;
 pub mod align;
 pub mod btf;
+pub mod crack;
 pub mod decorrelate;
 pub mod factorize;
 pub mod formats;
