@@ -4,6 +4,7 @@
 //! functions on plain types; node adapters for the engine are thin.
 
 pub mod btf;
+pub mod height;
 pub mod image;
 pub mod rng;
 
