@@ -16,6 +16,9 @@
 //! coordinates (u = column, v = row), where the gradient of a normal `n` is
 //! `(dz/du, dz/dv) = (-nx / nz, +ny / nz)`.
 
+// Grid kernels index several arrays by (x, y) at once; range loops read best.
+#![allow(clippy::needless_range_loop)]
+
 mod integrate;
 mod mesh;
 mod occlusion;

@@ -267,7 +267,7 @@ impl Fitter {
         }
         let eig = a.symmetric_eigenvalues();
         let (lo, hi) = (eig.min(), eig.max());
-        if !(lo > 1e-4 * hi) {
+        if lo.is_nan() || lo <= 1e-4 * hi {
             return None;
         }
         let b = a.cholesky()?.solve(&r);
