@@ -10,6 +10,7 @@ pub mod crack;
 pub mod decorrelate;
 pub mod factorize;
 pub mod formats;
+pub mod height;
 pub mod image;
 pub mod linalg;
 pub mod render;
