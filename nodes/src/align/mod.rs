@@ -25,6 +25,8 @@ pub mod refine;
 pub mod reparam;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod truth_tests;
 
 pub use correlate::{ShFactors, So3Grid};
 pub use frames::Frames;
@@ -32,7 +34,7 @@ pub use reparam::{reparameterize, restore};
 
 use crate::rng::Rng;
 use crate::sh::wigner::{mat_mul, nearest_rotation, real_wigner, transpose, Mat3, IDENTITY};
-use crate::sh::{sh_len, Projector};
+use crate::sh::{sh_len, Hemisphere, Projector};
 use crate::Btf;
 use correlate::{argmax_grid, GridWorkspace, PreparedFactors};
 use factor::TexelProjector;
@@ -64,6 +66,8 @@ pub struct AlignParams {
     pub cluster_iterations: usize,
     /// Seed of the random reference / cluster choices. Default: 0.
     pub seed: u64,
+    /// How reflectance continues below the horizon in the SH projection. Default: zero.
+    pub hemisphere: Hemisphere,
     /// Remove each cluster's mean rotation so frames are relative to the
     /// mean surface frame. Default: true.
     pub center: bool,
@@ -81,6 +85,7 @@ impl Default for AlignParams {
             clusters: 1,
             cluster_iterations: 4,
             seed: 0,
+            hemisphere: Hemisphere::Zero,
             center: true,
         }
     }
@@ -154,8 +159,8 @@ pub fn texel_factors(btf: &Btf, p: &AlignParams) -> Result<Vec<ShFactors>, Align
     let tp = TexelProjector::new(
         p.band,
         p.rank,
-        Projector::for_sampling(p.band, btf.views()),
-        Projector::for_sampling(p.band, btf.lights()),
+        Projector::for_sampling_with(p.band, btf.views(), p.hemisphere),
+        Projector::for_sampling_with(p.band, btf.lights(), p.hemisphere),
     );
     let channels = btf.channels();
     let inv = 1.0 / channels as f64;

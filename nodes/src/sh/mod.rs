@@ -34,6 +34,16 @@ pub fn sh_index(l: usize, m: i64) -> usize {
     ((l * l + l) as i64 + m) as usize
 }
 
+/// How a function measured on the upper hemisphere continues below it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum Hemisphere {
+    /// Zero below the horizon (the default; see the module docs).
+    #[default]
+    Zero,
+    /// Mirrored at the horizon: continuous, so its SH expansion rings less.
+    Mirror,
+}
+
 /// Errors of SH projection.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ShError {
@@ -194,6 +204,31 @@ impl Projector {
         Self::new(l_max, &Quadrature::for_sampling(s))
     }
 
+    /// Projector of a BTF direction set with the lower hemisphere treated as
+    /// chosen: zero, or the mirror image `f(x, y, -z) = f(x, y, z)` (then
+    /// `Y_lm(x, y, -z) = (-1)^(l+m) Y_lm(x, y, z)` doubles the coefficients with
+    /// even `l + m` and cancels the others).
+    pub fn for_sampling_with(l_max: usize, s: &Sampling, hemisphere: Hemisphere) -> Self {
+        let p = Self::for_sampling(l_max, s);
+        match hemisphere {
+            Hemisphere::Zero => p,
+            Hemisphere::Mirror => p.mirrored(),
+        }
+    }
+
+    /// This projector (of upper-hemisphere samples) applied to the mirror
+    /// extension of the sampled function.
+    pub fn mirrored(mut self) -> Self {
+        for l in 0..=self.l_max {
+            for m in -(l as i64)..=(l as i64) {
+                let f = if (l as i64 + m).rem_euclid(2) == 0 { 2.0 } else { 0.0 };
+                let c = sh_index(l, m);
+                self.matrix[c * self.samples..(c + 1) * self.samples].iter_mut().for_each(|x| *x *= f);
+            }
+        }
+        self
+    }
+
     /// SH coefficients of samples `f` (one per direction), checked finite.
     pub fn project(&self, f: &[f64]) -> Result<Vec<f64>, ShError> {
         if f.len() != self.samples {
@@ -304,6 +339,25 @@ mod tests {
         f[5] = f64::NAN;
         assert!(matches!(p.project(&f), Err(ShError::NonFinite { index: 5, .. })));
         assert!(matches!(p.project(&f[..3]), Err(ShError::Length { .. })));
+    }
+
+    #[test]
+    fn mirrored_projection_is_the_projection_of_the_even_extension() {
+        // f = z^2 + x on the upper hemisphere; its mirror image is z^2 + x on
+        // the whole sphere, a band-2 polynomial the Gauss rule projects exactly.
+        let l = 4;
+        let q = Quadrature::gauss_sphere(l + 1, 2 * l + 1);
+        let full = Projector::new(l, &q);
+        let f = |d: &[f64; 3]| d[2] * d[2] + d[0];
+        let exact = full.project(&q.dirs.iter().map(f).collect::<Vec<_>>()).unwrap();
+        // Upper half of the same rule (Gauss nodes are symmetric in z).
+        let upper: Vec<usize> = (0..q.dirs.len()).filter(|&i| q.dirs[i][2] > 0.0).collect();
+        let dirs: Vec<[f64; 3]> = upper.iter().map(|&i| q.dirs[i]).collect();
+        let weights = upper.iter().map(|&i| q.weights[i]).collect();
+        let p = Projector::new(l, &Quadrature { dirs: dirs.clone(), weights }).mirrored();
+        let got = p.project(&dirs.iter().map(f).collect::<Vec<_>>()).unwrap();
+        let e = got.iter().zip(&exact).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(e < 1e-12, "{e}");
     }
 
     #[test]
