@@ -6,8 +6,10 @@
 pub mod align;
 pub mod btf;
 pub mod image;
+pub mod render;
 pub mod rng;
 pub mod sh;
+pub mod synth;
 
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};
 pub use image::Image;
