@@ -3,6 +3,7 @@
 //! procedural crack patterns. Each module holds its algorithms as plain
 //! functions on plain types; node adapters for the engine are thin.
 
+pub mod analogy;
 pub mod btf;
 pub mod image;
 pub mod rng;
