@@ -329,7 +329,7 @@ mod tests {
 
     #[test]
     fn pca_is_bitwise_identical_at_one_and_two_threads() {
-        let (n, d) = (5000, EXACT_MAX_DIM + 10);
+        let (n, d) = (SUPER + 100, EXACT_MAX_DIM + 2);
         let x = data(n, d, 2);
         let run = |threads| {
             rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| {
