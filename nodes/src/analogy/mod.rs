@@ -25,6 +25,8 @@ mod pyramid;
 mod synthesis;
 
 #[cfg(test)]
+mod scenario;
+#[cfg(test)]
 mod tests;
 
 pub use appearance::{appearance_space, AppearanceParams, AppearanceProjection};
