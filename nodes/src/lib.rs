@@ -5,6 +5,7 @@
 
 pub mod adapters;
 pub mod align;
+pub mod analogy;
 pub mod btf;
 pub mod crack;
 pub mod decorrelate;
