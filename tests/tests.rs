@@ -1,1 +1,106 @@
+//! Integration tests of whole recipes through the library, with the domain's
+//! node kinds: the shipped recipes validate, a small end-to-end recipe gives
+//! the right answers, is served from cache the second time, and writes the
+//! same bytes whatever the thread count.
 
+use meso::engine::{Engine, Registry, RunOptions, Status};
+use std::path::{Path, PathBuf};
+
+fn engine() -> Engine {
+    let mut reg = Registry::new();
+    meso::nodes::register(&mut reg);
+    Engine::new(reg)
+}
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn every_shipped_recipe_validates() {
+    let e = engine();
+    let mut seen = 0;
+    for entry in std::fs::read_dir(repo().join("graphs")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().and_then(|x| x.to_str()) == Some("ron") {
+            if let Err(errs) = e.load(&path) {
+                panic!("{} does not validate:\n{errs}", path.display());
+            }
+            seen += 1;
+        }
+    }
+    assert!(seen >= 1, "no recipes found in graphs/");
+}
+
+/// A tiny synthetic pipeline: flat Lambertian BTF, global factorization,
+/// render, save. The flat Lambertian surface is rank one per channel, so
+/// the factorization must be exact up to half-float storage.
+const SMALL: &str = r#"
+Recipe(
+    version: 2,
+    nodes: {
+        "btf": Synth(
+            width: 8, height: 8,
+            brdf: Lambertian(albedo: (0.6, 0.4, 0.2)),
+            views: Rings(rings: 1, max_theta_deg: 30.0),
+            lights: Rings(rings: 2, max_theta_deg: 60.0),
+        ),
+        "compressed": Factorize(btf: "btf", method: Global(rank: Fixed(2)), seed: 3),
+        "render": Render(
+            btf: "compressed", width: 16, height: 16, shape: Plane,
+            view: (theta_deg: 0.0, phi_deg: 0.0),
+            lights: [(direction: (theta_deg: 30.0, phi_deg: 0.0))],
+        ),
+        "save": SaveImage(image: "render", path: "render.exr"),
+        "unused": Render(
+            btf: "btf", width: 4, height: 4, shape: Sphere,
+            view: (theta_deg: 0.0, phi_deg: 0.0),
+            lights: [(direction: (theta_deg: 10.0, phi_deg: 0.0))],
+        ),
+    },
+    outputs: ["save", "compressed.metrics"],
+)
+"#;
+
+fn run_small(dir: &Path, threads: usize) -> (meso::engine::RunReport, Vec<u8>) {
+    let recipe = dir.join("small.ron");
+    std::fs::write(&recipe, SMALL).unwrap();
+    let e = engine().with_disk_cache(&dir.join("cache"), 1 << 30).unwrap();
+    let graph = e.load(&recipe).unwrap();
+    let mut opts = RunOptions::new(&dir.join("out"));
+    opts.threads = Some(threads);
+    let report = e.run(&graph, &opts).unwrap();
+    let bytes = std::fs::read(dir.join("out/render.exr")).unwrap();
+    (report, bytes)
+}
+
+#[test]
+fn a_small_pipeline_is_exact_cached_and_thread_count_independent() {
+    let a = tempfile::tempdir().unwrap();
+    let (first, bytes1) = run_small(a.path(), 1);
+    assert!(!first.failed(), "{first:?}");
+    assert_eq!(first.status("unused"), Some(Status::LeftOut));
+    assert_eq!(first.status("compressed"), Some(Status::Ran));
+    let m = first.node("compressed").unwrap().metrics.clone().unwrap();
+    // Rank one per channel plus the mean: only half-float rounding remains
+    // (relative 2^-11 of values below 0.6/pi).
+    assert!(m["rmse"] < 2e-4, "rmse {}", m["rmse"]);
+    assert!(m["compression_ratio"] > 1.0);
+
+    // The rendered plane under a 30 degree light is albedo/pi * cos 30 deg.
+    let img = meso::nodes::formats::read_image(&a.path().join("out/render.exr"), &Default::default()).unwrap();
+    let expected = [0.6f32, 0.4, 0.2].map(|a| a / std::f32::consts::PI * 30f32.to_radians().cos());
+    for px in img.data().chunks(3) {
+        for c in 0..3 {
+            assert!((px[c] - expected[c]).abs() < 2e-3, "{px:?} vs {expected:?}");
+        }
+    }
+
+    let (second, bytes2) = run_small(a.path(), 1);
+    assert_eq!(second.with_status(Status::Ran), Vec::<&str>::new(), "{second:?}");
+    assert_eq!(bytes1, bytes2);
+
+    let b = tempfile::tempdir().unwrap();
+    let (_, bytes_two_threads) = run_small(b.path(), 2);
+    assert_eq!(bytes1, bytes_two_threads, "output depends on the thread count");
+}

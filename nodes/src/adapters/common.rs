@@ -64,6 +64,9 @@ pub fn as_source(v: &Value) -> Option<&dyn BtfSource> {
     if let Some(f) = any.downcast_ref::<crate::factorize::Factorized>() {
         return Some(f);
     }
+    if let Some(d) = any.downcast_ref::<crate::formats::Dfmf>() {
+        return Some(d);
+    }
     None
 }
 

@@ -3,9 +3,13 @@
 //! list below is the whole set of node kinds and value decoders the `meso`
 //! CLI knows; add a line per new adapter.
 
+pub mod analogy;
 pub mod common;
+pub mod crack;
 pub mod factorize;
+pub mod features;
 pub mod image;
+pub mod io;
 pub mod render;
 pub mod synth;
 
@@ -18,6 +22,9 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register_decoder("Metrics", meso_engine::Metrics::decode);
     reg.register_decoder("Factorized", crate::factorize::Factorized::decode_value);
     reg.register_decoder("Frames", crate::align::Frames::decode_value);
+    reg.register_decoder("Dfmf", crate::formats::Dfmf::decode_value);
+    reg.register_decoder("CrackPattern", crate::crack::CrackPattern::decode_value);
+    reg.register_decoder("CoordMap", crate::analogy::CoordMap::decode_value);
     reg.register::<image::LoadImage>();
     reg.register::<image::SaveImage>();
     reg.register::<synth::Synth>();
@@ -25,4 +32,17 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register::<render::Compare>();
     reg.register::<factorize::Decorrelate>();
     reg.register::<factorize::Factorize>();
+    reg.register::<io::LoadBtf>();
+    reg.register::<io::LoadDfmf>();
+    reg.register::<io::SaveBtf>();
+    reg.register::<features::Height>();
+    reg.register::<features::Align>();
+    reg.register::<crack::Crack>();
+    reg.register::<crack::CrackMorph>();
+    reg.register::<crack::CrackFit>();
+    reg.register::<crack::SaveSites>();
+    reg.register::<analogy::BtfFeatures>();
+    reg.register::<analogy::Analogy>();
+    reg.register::<analogy::ApplyMap>();
+    reg.register::<analogy::ApplyMapImage>();
 }

@@ -1,0 +1,105 @@
+//! Nodes `BtfFeatures` (a BTF reduced to a feature image), `Analogy` (the
+//! coordinate map that makes a source follow an edited feature image) and
+//! `ApplyMap` / `ApplyMapImage` (gather a BTF or any per-texel map through it).
+
+use crate::analogy::{apply_to_btf, apply_to_image, btf_features, prepare_source, synthesize, AnalogyParams};
+use crate::analogy::{BtfFeatureMethod, CoordMap};
+use crate::{Btf, Image};
+use meso_engine::{Ctx, Node, NodeError, ParamError, Port};
+use serde::{Deserialize, Serialize};
+
+pub struct BtfFeatures;
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BtfFeaturesParams {
+    /// `Pca(components: 64)` (default), `Frontal(components: n)` or `Greedy(images: n)`.
+    pub method: BtfFeatureMethod,
+    pub seed: u64,
+}
+
+impl Node for BtfFeatures {
+    const KIND: &'static str = "BtfFeatures";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Reduce a BTF to a multi-channel feature image (PCA, frontal view, greedy images)";
+    const INPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "a dense BTF")];
+    const OUTPUTS: &'static [Port] = &[Port::new("image", &["Image"], "per-texel feature vectors")];
+    type Params = BtfFeaturesParams;
+
+    fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let img = btf_features(ctx.input::<Btf>("btf")?, &p.method, p.seed)?;
+        ctx.output("image", img);
+        Ok(())
+    }
+}
+
+pub struct Analogy;
+
+impl Node for Analogy {
+    const KIND: &'static str = "Analogy";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Multi-level image analogy: per target texel, the source texel to copy (a CoordMap)";
+    const INPUTS: &'static [Port] = &[
+        Port::new("source", &["Image"], "source feature A (height + normals, one BTF image, ...)"),
+        Port::new("appearance", &["Image"], "source appearance A' (e.g. BtfFeatures); default A").optional(),
+        Port::new("target", &["Image"], "edited target feature B, same channels as A"),
+    ];
+    const OUTPUTS: &'static [Port] = &[Port::new("map", &["CoordMap"], "per target texel, a source texel")];
+    type Params = AnalogyParams;
+
+    fn check(p: &Self::Params) -> Result<(), ParamError> {
+        p.validate().map_err(|e| ParamError::whole(e.to_string()))
+    }
+
+    fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let a = ctx.input::<Image>("source")?;
+        let ap = ctx.input_opt::<Image>("appearance")?.unwrap_or(a);
+        ctx.progress(0, 2, "source index");
+        let idx = prepare_source(a, ap, &p.source)?;
+        ctx.progress(1, 2, "synthesis");
+        let map = synthesize(&idx, ctx.input::<Image>("target")?, p)?;
+        ctx.output("map", map);
+        Ok(())
+    }
+}
+
+/// No parameters: the map says everything.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoParams {}
+
+pub struct ApplyMap;
+
+impl Node for ApplyMap {
+    const KIND: &'static str = "ApplyMap";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Gather a BTF's reflectance functions through a CoordMap (the edited BTF, no refit)";
+    const INPUTS: &'static [Port] =
+        &[Port::new("map", &["CoordMap"], "from Analogy"), Port::new("btf", &["Btf"], "the source BTF")];
+    const OUTPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "the edited BTF, at the map's size")];
+    type Params = NoParams;
+
+    fn run(_: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let btf = apply_to_btf(ctx.input::<CoordMap>("map")?, ctx.input::<Btf>("btf")?)?;
+        ctx.output("btf", btf);
+        Ok(())
+    }
+}
+
+pub struct ApplyMapImage;
+
+impl Node for ApplyMapImage {
+    const KIND: &'static str = "ApplyMapImage";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Gather any per-texel map (albedo, normals, height) through a CoordMap";
+    const INPUTS: &'static [Port] =
+        &[Port::new("map", &["CoordMap"], "from Analogy"), Port::new("image", &["Image"], "a map at the source size")];
+    const OUTPUTS: &'static [Port] = &[Port::new("image", &["Image"], "the map at the target size")];
+    type Params = NoParams;
+
+    fn run(_: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let img = apply_to_image(ctx.input::<CoordMap>("map")?, ctx.input::<Image>("image")?)?;
+        ctx.output("image", img);
+        Ok(())
+    }
+}
