@@ -283,7 +283,8 @@ fn cmd_watch(args: &RunArgs, max_rebuilds: Option<u64>, debounce_ms: u64) -> Exi
             }
             WatchEvent::Invalid(errs) => {
                 print_recipe_errors(errs);
-                let _ = writeln!(out, "[build {build}] recipe invalid ({} errors); watching for a fix", errs.errors.len());
+                let _ =
+                    writeln!(out, "[build {build}] recipe invalid ({} errors); watching for a fix", errs.errors.len());
             }
             WatchEvent::Failed(e) => {
                 eprintln!("error: {e}");
@@ -491,7 +492,10 @@ fn print_recipe_errors(errs: &RecipeErrors) {
         let diag = RecipeDiagnostic {
             message: format!("{name}:{e}"),
             src: miette::NamedSource::new(name.clone(), errs.source.clone()),
-            span: (e.span.start.min(errs.source.len()), len.min(errs.source.len() - e.span.start.min(errs.source.len())))
+            span: (
+                e.span.start.min(errs.source.len()),
+                len.min(errs.source.len() - e.span.start.min(errs.source.len())),
+            )
                 .into(),
             label,
         };

@@ -76,7 +76,8 @@ fn run_writes_files_reports_json_and_a_second_run_is_cached() {
     let v = json(&d.run(&["run", "r.ron", "--json"]));
     assert_eq!(statuses(&v), pairs(&[("img", "ran"), ("png", "ran"), ("exr", "ran")]));
     assert_eq!(v["ok"], true);
-    let files: Vec<PathBuf> = v["files"].as_array().unwrap().iter().map(|f| PathBuf::from(f.as_str().unwrap())).collect();
+    let files: Vec<PathBuf> =
+        v["files"].as_array().unwrap().iter().map(|f| PathBuf::from(f.as_str().unwrap())).collect();
     assert_eq!(files, [Path::new("out/r/copy.png"), Path::new("out/r/copy.exr")]);
     // The copies hold the input's pixels (PNG exactly; EXR as f32 of the 8-bit values).
     let input = image::open(d.path("in.png")).unwrap().to_rgb8();

@@ -150,7 +150,10 @@ impl DiskCache {
     /// reading them (for `meso graph`). Returns the output hashes.
     pub fn peek(&self, key: &Hash) -> Option<Vec<(String, Hash)>> {
         let (outputs, _) = read_node(&fs::read(self.node_path(key)).ok()?).ok()?;
-        outputs.iter().all(|(_, _, h)| self.object_path(h).is_file()).then(|| outputs.into_iter().map(|(p, _, h)| (p, h)).collect())
+        outputs
+            .iter()
+            .all(|(_, _, h)| self.object_path(h).is_file())
+            .then(|| outputs.into_iter().map(|(p, _, h)| (p, h)).collect())
     }
 
     /// Reads, verifies and decodes the entry of node key `key`.
@@ -182,7 +185,11 @@ impl DiskCache {
                 }
                 Ok(v) => {
                     let _ = fs::remove_file(&opath);
-                    return Lookup::Corrupt(format!("object {} decodes to {}, not {ty}", opath.display(), v.type_name()));
+                    return Lookup::Corrupt(format!(
+                        "object {} decodes to {}, not {ty}",
+                        opath.display(),
+                        v.type_name()
+                    ));
                 }
                 Err(reason) => {
                     let _ = fs::remove_file(&opath);
@@ -406,7 +413,8 @@ pub fn describe_entry(bytes: &[u8]) -> Option<String> {
     if bytes.len() >= 12 && &bytes[..8] == NODE_MAGIC {
         return Some(match read_node(bytes) {
             Ok((outs, files)) => {
-                let outs: Vec<String> = outs.iter().map(|(p, t, h)| format!("{p}: {t} {}", &h.to_hex()[..16])).collect();
+                let outs: Vec<String> =
+                    outs.iter().map(|(p, t, h)| format!("{p}: {t} {}", &h.to_hex()[..16])).collect();
                 let files: Vec<String> = files.iter().map(|(p, _)| p.display().to_string()).collect();
                 format!("meso cache node entry: outputs [{}], files written [{}]", outs.join(", "), files.join(", "))
             }

@@ -162,7 +162,13 @@ impl<'a> ser::Serializer for &'a mut Canon {
         self.str(name);
         Ok(self)
     }
-    fn serialize_tuple_variant(self, _: &'static str, _: u32, variant: &'static str, _: usize) -> Result<Self, CanonError> {
+    fn serialize_tuple_variant(
+        self,
+        _: &'static str,
+        _: u32,
+        variant: &'static str,
+        _: usize,
+    ) -> Result<Self, CanonError> {
         self.tag(b'W');
         self.str(variant);
         Ok(self)
@@ -176,7 +182,13 @@ impl<'a> ser::Serializer for &'a mut Canon {
         self.str(name);
         Ok(self)
     }
-    fn serialize_struct_variant(self, _: &'static str, _: u32, variant: &'static str, _: usize) -> Result<Self, CanonError> {
+    fn serialize_struct_variant(
+        self,
+        _: &'static str,
+        _: u32,
+        variant: &'static str,
+        _: usize,
+    ) -> Result<Self, CanonError> {
         self.tag(b'X');
         self.str(variant);
         Ok(self)

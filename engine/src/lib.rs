@@ -20,7 +20,7 @@ pub mod watch;
 
 pub use cache::{CacheError, DiskCache, GcReport};
 pub use data::{CodecError, Data, Decoder, Metrics, Value};
-pub use node::{Ctx, FileInput, Node, NodeError, NoProgress, ParamError, Port, Progress};
+pub use node::{Ctx, FileInput, NoProgress, Node, NodeError, ParamError, Port, Progress};
 pub use recipe::{Graph, RecipeError, RecipeErrors};
 pub use registry::{KindInfo, Registry};
 pub use run::{Engine, NodeReport, PlanState, RunError, RunOptions, RunReport, Status};

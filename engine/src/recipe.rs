@@ -215,7 +215,11 @@ fn load_inner(registry: &Registry, path: &Path, text: &str, errs: &mut Errs) -> 
     let fields = root.fields().expect("checked struct");
     for f in fields {
         if !matches!(f.name.as_str(), "version" | "nodes" | "outputs") {
-            errs.push(None, f.name_span, format!("unknown recipe field `{}` (expected version, nodes, outputs)", f.name));
+            errs.push(
+                None,
+                f.name_span,
+                format!("unknown recipe field `{}` (expected version, nodes, outputs)", f.name),
+            );
         }
     }
 
@@ -446,11 +450,7 @@ fn load_inner(registry: &Registry, path: &Path, text: &str, errs: &mut Errs) -> 
     for cycle in cycles(&graph) {
         let first = cycle[0];
         let names: Vec<&str> = cycle.iter().chain([&first]).map(|&i| graph.nodes[i].name.as_str()).collect();
-        errs.push(
-            Some(&graph.nodes[first].name),
-            graph.nodes[first].span,
-            format!("cycle: {}", names.join(" -> ")),
-        );
+        errs.push(Some(&graph.nodes[first].name), graph.nodes[first].span, format!("cycle: {}", names.join(" -> ")));
     }
     if errs.list.is_empty() {
         Some(graph)
@@ -493,7 +493,9 @@ fn cycles(g: &Graph) -> Vec<Vec<usize>> {
             let mut path = vec![nodes[0]];
             let mut seen = BTreeSet::from([nodes[0]]);
             let mut cur = nodes[0];
-            while let Some(next) = (0..g.nodes.len()).find(|&m| set.contains(&m) && !seen.contains(&m) && g.deps(m).any(|d| d == cur)) {
+            while let Some(next) =
+                (0..g.nodes.len()).find(|&m| set.contains(&m) && !seen.contains(&m) && g.deps(m).any(|d| d == cur))
+            {
                 path.push(next);
                 seen.insert(next);
                 cur = next;
@@ -510,7 +512,10 @@ fn cycles(g: &Graph) -> Vec<Vec<usize>> {
 fn upgrade(root: &mut Sv, version: i128) -> Result<(), (Span, String)> {
     let vspan = root.field("version").map(|f| f.value.span).unwrap_or_default();
     if version > CURRENT_VERSION {
-        return Err((vspan, format!("recipe version {version} is newer than this meso understands ({CURRENT_VERSION})")));
+        return Err((
+            vspan,
+            format!("recipe version {version} is newer than this meso understands ({CURRENT_VERSION})"),
+        ));
     }
     if version < 1 {
         return Err((vspan, format!("unknown recipe version {version} (versions 1 to {CURRENT_VERSION} exist)")));

@@ -224,7 +224,9 @@ impl Engine {
             let inputs: Option<Vec<Vec<Hash>>> = graph.nodes[n]
                 .inputs
                 .iter()
-                .map(|b| b.sources.iter().map(|s| hashes[s.node].as_ref().and_then(|h| h.get(s.port).copied())).collect())
+                .map(|b| {
+                    b.sources.iter().map(|s| hashes[s.node].as_ref().and_then(|h| h.get(s.port).copied())).collect()
+                })
                 .collect();
             let Some(inputs) = inputs else { continue };
             let Ok(key) = node_key(graph, n, &inputs) else { continue };
@@ -259,7 +261,15 @@ impl Engine {
                 AtomicUsize::new(deps.len())
             })
             .collect();
-        let shared = Shared { engine: self, graph, opts, slots: &slots, dependents: &dependents, pending: &pending, notes: &notes };
+        let shared = Shared {
+            engine: self,
+            graph,
+            opts,
+            slots: &slots,
+            dependents: &dependents,
+            pending: &pending,
+            notes: &notes,
+        };
         let go = || {
             rayon::scope(|s| {
                 for n in 0..graph.nodes.len() {
@@ -383,11 +393,19 @@ impl<'a> Shared<'a> {
                 Lookup::Hit(p) if files_intact(out_dir, &p.files) => {
                     let p = Arc::new(p);
                     self.engine.memory.lock().unwrap().insert(key, p.clone());
-                    return Slot { status: Status::Cached, seconds: 0.0, key: Some(key), produced: Some(p), error: None };
+                    return Slot {
+                        status: Status::Cached,
+                        seconds: 0.0,
+                        key: Some(key),
+                        produced: Some(p),
+                        error: None,
+                    };
                 }
-                Lookup::Corrupt(reason) => {
-                    self.notes.lock().unwrap().push(format!("node `{}`: discarded a corrupt cache entry ({reason})", gn.name))
-                }
+                Lookup::Corrupt(reason) => self
+                    .notes
+                    .lock()
+                    .unwrap()
+                    .push(format!("node `{}`: discarded a corrupt cache entry ({reason})", gn.name)),
                 _ => {}
             }
         }

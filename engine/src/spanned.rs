@@ -50,9 +50,15 @@ pub enum Val {
     List(Vec<Sv>),
     Map(Vec<(Sv, Sv)>),
     /// `Name(a: 1, b: 2)` or `(a: 1)`.
-    Struct { name: Option<(String, Span)>, fields: Vec<Field> },
+    Struct {
+        name: Option<(String, Span)>,
+        fields: Vec<Field>,
+    },
     /// `Name(1, 2)`, `Name()` or `(1, 2)`.
-    Tuple { name: Option<(String, Span)>, items: Vec<Sv> },
+    Tuple {
+        name: Option<(String, Span)>,
+        items: Vec<Sv>,
+    },
     /// A bare identifier: a unit struct or enum variant, e.g. `Ward`.
     Ident(String),
     Some(Box<Sv>),
@@ -191,7 +197,9 @@ impl Parser<'_> {
                     let mut depth = 1;
                     while depth > 0 {
                         match (self.peek(), self.b.get(self.pos + 1)) {
-                            (None, _) => return Err(SpanError::at("unterminated block comment", Span::new(start, start + 2))),
+                            (None, _) => {
+                                return Err(SpanError::at("unterminated block comment", Span::new(start, start + 2)))
+                            }
                             (Some(b'*'), Some(b'/')) => {
                                 depth -= 1;
                                 self.pos += 2;
@@ -400,7 +408,8 @@ impl Parser<'_> {
                             if self.peek() != Some(b'{') {
                                 return Err(self.err("expected `{` in a unicode escape"));
                             }
-                            let close = self.src[self.pos..].find('}').ok_or_else(|| self.err("unterminated escape"))?;
+                            let close =
+                                self.src[self.pos..].find('}').ok_or_else(|| self.err("unterminated escape"))?;
                             let hex = &self.src[self.pos + 1..self.pos + close];
                             let ch = u32::from_str_radix(hex, 16)
                                 .ok()
@@ -593,7 +602,11 @@ impl<'de> de::Deserializer<'de> for &'de Sv {
         }
     }
 
-    fn deserialize_newtype_struct<V: Visitor<'de>>(self, name: &'static str, visitor: V) -> Result<V::Value, SpanError> {
+    fn deserialize_newtype_struct<V: Visitor<'de>>(
+        self,
+        name: &'static str,
+        visitor: V,
+    ) -> Result<V::Value, SpanError> {
         let r = match &self.val {
             Val::Tuple { name: Some((n, _)), items } if n == name && items.len() == 1 => {
                 visitor.visit_newtype_struct(&items[0])
@@ -748,7 +761,11 @@ impl<'de> de::VariantAccess<'de> for Enum<'de> {
             _ => Err(SpanError::at("expected a tuple variant", self.sv.span)),
         }
     }
-    fn struct_variant<V: Visitor<'de>>(self, _fields: &'static [&'static str], visitor: V) -> Result<V::Value, SpanError> {
+    fn struct_variant<V: Visitor<'de>>(
+        self,
+        _fields: &'static [&'static str],
+        visitor: V,
+    ) -> Result<V::Value, SpanError> {
         match &self.sv.val {
             Val::Struct { fields, .. } => visitor.visit_map(FieldsAcc { it: fields.iter(), value: None }),
             Val::Tuple { items, .. } if items.is_empty() => visitor.visit_map(FieldsAcc { it: [].iter(), value: None }),
@@ -788,7 +805,12 @@ mod tests {
         let p: P = from_sv(&sv).unwrap();
         assert_eq!(
             p,
-            P { size: 64, brdf: Brdf::Ward { rho_d: 0.5, alpha: 1.0 }, seed: Some(3), names: vec!["a".into(), "b".into()] }
+            P {
+                size: 64,
+                brdf: Brdf::Ward { rho_d: 0.5, alpha: 1.0 },
+                seed: Some(3),
+                names: vec!["a".into(), "b".into()]
+            }
         );
         let src = "S(\n  size: 64,\n  brdf: Lambert,\n  names: [1],\n)";
         let err = from_sv::<P>(&parse(src).unwrap()).unwrap_err();

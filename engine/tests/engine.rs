@@ -350,9 +350,10 @@ fn pos(text: &str, needle: &str, n: usize) -> (usize, usize) {
 
 #[track_caller]
 fn assert_error(errs: &RecipeErrors, node: Option<&str>, at: (usize, usize), contains: &str) {
-    let found = errs.errors.iter().any(|e| {
-        e.node.as_deref() == node && (e.line, e.column) == at && e.message.contains(contains)
-    });
+    let found = errs
+        .errors
+        .iter()
+        .any(|e| e.node.as_deref() == node && (e.line, e.column) == at && e.message.contains(contains));
     assert!(found, "no error for node {node:?} at {at:?} containing {contains:?} in:\n{errs}");
     let line = format!("{}:{}:", at.0, at.1);
     assert!(errs.to_string().contains(&line));
@@ -651,4 +652,69 @@ fn watch_rebuilds_only_stale_nodes_and_survives_a_broken_recipe() {
         h.join().unwrap();
     });
     assert!(rx.try_recv().is_err(), "exactly one rebuild per burst");
+}
+
+#[test]
+fn watch_turns_hundreds_of_saves_in_a_burst_into_one_rebuild_of_the_last_content() {
+    let f = Fixture::new();
+    f.write("w.ron", CHAIN);
+    let engine = Engine::new(registry());
+    let (tx, rx) = std::sync::mpsc::channel::<(Vec<String>, Option<f64>)>();
+    let recipe = f.path("w.ron");
+    std::thread::scope(|s| {
+        s.spawn(|| {
+            let mut n = 0;
+            watch(&engine, &recipe, &f.opts(), Duration::from_millis(250), |ev| {
+                let WatchEvent::Built(r) = ev else { panic!("unexpected event") };
+                let ran = r.with_status(Status::Ran).into_iter().map(String::from).collect();
+                tx.send((ran, r.node("stats").unwrap().metrics.as_ref().map(|m| m["mean"]))).unwrap();
+                n += 1;
+                if n == 3 {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            })
+            .unwrap();
+        });
+        let next = || rx.recv_timeout(Duration::from_secs(20)).expect("watch event");
+        assert_eq!(next().0.len(), 7);
+        std::thread::sleep(Duration::from_millis(100));
+        for i in 0..300 {
+            f.write("a.txt", &format!("{i} {i} {i}"));
+        }
+        f.write("a.txt", "7 7 7");
+        // sa = 14, sb = 6 11 16, sum = 20 25 30.
+        let (ran, mean) = next();
+        assert_eq!(ran, ["ra", "sa", "sum", "stats", "write"]);
+        assert_eq!(mean, Some(25.0));
+        assert!(rx.recv_timeout(Duration::from_millis(700)).is_err(), "a second rebuild for one burst");
+        f.write("a.txt", "1 2 3");
+        assert_eq!(next().1, Some(15.0));
+    });
+}
+
+#[test]
+fn a_cache_that_cannot_be_written_is_reported_and_the_run_still_succeeds() {
+    let f = Fixture::new();
+    let engine = f.engine();
+    let g = f.load(&engine, "r.ron", CHAIN);
+    engine.run(&g, &f.opts()).unwrap();
+    let before = std::fs::read_to_string(f.path("out/sum.txt")).unwrap();
+    // The objects directory becomes a file: every store fails.
+    std::fs::remove_dir_all(f.cache().join("objects")).unwrap();
+    std::fs::write(f.cache().join("objects"), b"").unwrap();
+    f.write("a.txt", "1 2 4");
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert!(!r.failed());
+    assert_eq!(r.with_status(Status::Ran), ["ra", "sa", "sum", "stats", "write"]);
+    let notes: Vec<&String> = r.notes.iter().filter(|n| n.contains("result not cached")).collect();
+    assert_eq!(notes.len(), 5, "{:?}", r.notes);
+    assert!(notes[0].contains(".meso-cache"), "the note names the cache directory: {}", notes[0]);
+    assert_ne!(std::fs::read_to_string(f.path("out/sum.txt")).unwrap(), before);
+    // A cache directory that cannot be opened is a clear error naming it.
+    let err = Engine::new(registry()).with_disk_cache(&f.cache(), 1).err().unwrap();
+    assert!(err.to_string().contains(".meso-cache"), "{err}");
+    let err = Engine::new(registry()).with_disk_cache(&f.path("a.txt").join("cache"), 1).err().unwrap();
+    assert!(err.to_string().contains("a.txt"), "{err}");
 }

@@ -85,7 +85,11 @@ pub fn read_image(path: &Path) -> Result<Image, ImageFileError> {
                     o.extend(names.iter().enumerate().filter(|(i, _)| !taken.contains(i)).map(|(i, n)| (i, n.clone())));
                     o
                 } else {
-                    names.iter().enumerate().map(|(i, n)| (i, if n == "Y" { "gray".into() } else { n.clone() })).collect()
+                    names
+                        .iter()
+                        .enumerate()
+                        .map(|(i, n)| (i, if n == "Y" { "gray".into() } else { n.clone() }))
+                        .collect()
                 }
             };
             let c = order.len();
@@ -146,7 +150,8 @@ pub fn encode_image(img: &Image, path: &Path) -> Result<Vec<u8>, ImageFileError>
                     AnyChannel::new(exr_name(&img.names()[k]).as_str(), FlatSamples::F32(samples))
                 })
                 .collect();
-            let layer = Layer::new((w, h), LayerAttributes::default(), Encoding::SMALL_LOSSLESS, AnyChannels::sort(channels));
+            let layer =
+                Layer::new((w, h), LayerAttributes::default(), Encoding::SMALL_LOSSLESS, AnyChannels::sort(channels));
             let mut cursor = std::io::Cursor::new(Vec::new());
             exr::prelude::Image::from_layer(layer).write().to_buffered(&mut cursor).map_err(|e| enc(e.to_string()))?;
             Ok(cursor.into_inner())
@@ -319,6 +324,9 @@ mod tests {
             encode_image(&Image::from_data(1, 1, 1, vec![f32::NAN]), Path::new("x.exr")),
             Err(ImageFileError::NonFinite { x: 0, y: 0, c: 0 })
         ));
-        assert!(matches!(encode_image(&gradient(1, 1, 5), Path::new("x.png")), Err(ImageFileError::PngChannels { .. })));
+        assert!(matches!(
+            encode_image(&gradient(1, 1, 5), Path::new("x.png")),
+            Err(ImageFileError::PngChannels { .. })
+        ));
     }
 }
