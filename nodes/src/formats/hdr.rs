@@ -74,6 +74,11 @@ pub fn decode_hdr(bytes: &[u8], orientation: HdrOrientation) -> Result<Image, Fo
         .filter(|(a, b)| a.is_x != b.is_x)
         .ok_or_else(|| bad(&format!("bad resolution line {line:?}")))?;
     let (major, minor) = axes;
+    // a corrupt line must not make the decoder allocate absurd amounts
+    const MAX_PIXELS: usize = 1 << 28;
+    if major.n.saturating_mul(minor.n) > MAX_PIXELS {
+        return Err(bad(&format!("{} x {} pixels is more than this reader accepts", major.n, minor.n)));
+    }
     let mut fixed = Vec::with_capacity(bytes.len() + 16);
     fixed.extend_from_slice(&bytes[..header_end]);
     fixed.extend_from_slice(format!("-Y {} +X {}\n", major.n, minor.n).as_bytes());

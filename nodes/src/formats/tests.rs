@@ -779,3 +779,61 @@ fn describe_names_the_header_fields() {
     assert!(d.contains("BDIF") && d.contains("compression 0"), "{d}");
     assert_eq!(read_bdif(&r, 1 << 20).unwrap().0.width(), 2);
 }
+
+const FIXTURES: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/formats");
+/// (view, light) pairs the reference script decodes.
+const REF_PAIRS: [(usize, usize); 4] = [(0, 0), (5, 17), (80, 80), (40, 3)];
+
+fn fixture_parts(model: ColorModel) -> DfmfParts {
+    let mut p = random_parts(
+        16,
+        12,
+        Sampling::bonn81(),
+        Sampling::bonn81(),
+        &[(4, Scalar::F16), (3, Scalar::F16), (2, Scalar::F16)],
+        21,
+    );
+    if model == ColorModel::YlogUdivYVdivY {
+        // keep Y = exp(d0) near 1 and U/Y, V/Y small, like real data
+        for (c, ch) in p.channels.iter_mut().enumerate() {
+            if let Factors::F32(sv) = &mut ch.sv {
+                sv.iter_mut().for_each(|x| *x *= if c == 0 { 0.5 } else { 0.2 });
+            }
+        }
+    }
+    p.color_model = model;
+    p
+}
+
+/// Writes the DFMF fixtures the reference script reads
+/// (`cargo test -p meso-nodes --lib formats::tests::write_fixtures -- --ignored`).
+#[test]
+#[ignore]
+fn write_fixtures() {
+    for (name, model) in [("dfmf_rgb", ColorModel::Rgb), ("dfmf_model11", ColorModel::YlogUdivYVdivY)] {
+        std::fs::write(format!("{FIXTURES}/{name}.btf"), encode_dfmf(&fixture_parts(model)).unwrap()).unwrap();
+    }
+}
+
+/// The decoder agrees with an independent numpy implementation of §4.2-4.3
+/// (scripts/dfmf_reference.py), whose outputs are stored beside the files.
+#[test]
+fn dfmf_fixtures_match_the_numpy_reference_decoder() {
+    for name in ["dfmf_rgb", "dfmf_model11"] {
+        let d = read_dfmf(std::path::Path::new(&format!("{FIXTURES}/{name}.btf"))).unwrap();
+        let raw = std::fs::read(format!("{FIXTURES}/{name}.ref.f32")).unwrap();
+        let reference: Vec<f32> = raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        let n = 16 * 12 * 3;
+        assert_eq!(reference.len(), REF_PAIRS.len() * n);
+        let mut img = vec![0f32; n];
+        let mut worst = 0f32;
+        for (i, &(v, l)) in REF_PAIRS.iter().enumerate() {
+            d.decode_image(v, l, &mut img);
+            for (a, b) in img.iter().zip(&reference[i * n..(i + 1) * n]) {
+                worst = worst.max((a - b).abs() / (1.0 + b.abs()));
+            }
+        }
+        // both sum exact f16 products in double precision; only the final f32 rounding differs
+        assert!(worst < 1e-6, "{name}: relative difference {worst}");
+    }
+}
