@@ -32,7 +32,7 @@ impl HalfBtf {
     /// Rounds every sample to the nearest f16.
     pub fn from_btf(btf: &Btf) -> Result<Self, HalfError> {
         let max = f16::MAX.to_f32();
-        if let Some(i) = btf.data().iter().position(|x| !(x.abs() <= max)) {
+        if let Some(i) = btf.data().iter().position(|x| x.is_nan() || x.abs() > max) {
             let (l, a, t) = (btf.lights().len(), btf.angular(), btf.texels());
             let j = (i / a) % t;
             return Err(HalfError::OutOfRange {
@@ -159,7 +159,7 @@ mod tests {
         assert_eq!(HalfBtf::from_btf(&back).unwrap().to_btf(1 << 20).unwrap(), back);
         let mut img = vec![0.0; 6 * 2];
         h.decode_image(3, 4, &mut img);
-        assert_eq!(img[(1 * 3 + 2) * 2 + 1], back.get(1, 2, 1, 3, 4));
+        assert_eq!(img[(3 + 2) * 2 + 1], back.get(1, 2, 1, 3, 4));
     }
 
     #[test]

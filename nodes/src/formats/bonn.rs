@@ -200,8 +200,11 @@ pub(crate) fn write_meta<W: Write>(o: &mut Out<W>, m: &BtfMeta) -> Result<(), Fo
     Ok(())
 }
 
+/// (theta, phi) pairs in radians.
+pub(crate) type Angles = Vec<[f32; 2]>;
+
 /// The direction table (§3.2): the views and the first view's light list.
-pub(crate) fn read_directions<R: Read>(r: &mut Bin<R>) -> Result<(Vec<[f32; 2]>, Vec<[f32; 2]>), FormatError> {
+pub(crate) fn read_directions<R: Read>(r: &mut Bin<R>) -> Result<(Angles, Angles), FormatError> {
     let v = r.u32("view count")? as u64;
     // each view needs at least its two angles and its light count
     r.check_count("view count", v, 12)?;
@@ -346,7 +349,7 @@ pub(crate) fn sampling(angles: &[[f32; 2]]) -> Sampling {
         if std.len() == dirs.len()
             && std.directions().iter().zip(&dirs).all(|(a, b)| {
                 let dp = (a.phi_deg - b.phi_deg).rem_euclid(360.0);
-                (a.theta_deg - b.theta_deg).abs() < 1e-3 && (dp < 1e-3 || dp > 360.0 - 1e-3)
+                (a.theta_deg - b.theta_deg).abs() < 1e-3 && !(1e-3..=360.0 - 1e-3).contains(&dp)
             })
         {
             return Sampling::custom(&std.name, dirs);

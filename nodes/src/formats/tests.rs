@@ -171,7 +171,8 @@ fn colour_models_invert_their_forward_transforms() {
     let ycocg = |p: [f64; 3]| {
         [p[0] / 4.0 + p[1] / 2.0 + p[2] / 4.0, (p[0] - p[2]) / 2.0, -p[0] / 4.0 + p[1] / 2.0 - p[2] / 4.0]
     };
-    let forward: Vec<(ColorModel, Box<dyn Fn([f64; 3]) -> [f64; 3]>)> = vec![
+    type Forward = Box<dyn Fn([f64; 3]) -> [f64; 3]>;
+    let forward: Vec<(ColorModel, Forward)> = vec![
         (ColorModel::Rgb, Box::new(|p| p)),
         (ColorModel::Yuv, Box::new(move |p| mul(&rgb2yuv, p))),
         (ColorModel::YCoCg, Box::new(ycocg)),
