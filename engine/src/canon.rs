@@ -63,7 +63,7 @@ macro_rules! ints {
     )*};
 }
 
-impl<'a> ser::Serializer for &'a mut Canon {
+impl ser::Serializer for &mut Canon {
     type Ok = ();
     type Error = CanonError;
     type SerializeSeq = Self;

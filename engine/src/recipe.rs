@@ -232,7 +232,7 @@ fn load_inner(registry: &Registry, path: &Path, text: &str, errs: &mut Errs) -> 
                     Some(name) if raw.iter().any(|(n, ..)| n == name) => {
                         errs.push(Some(name), k.span, "a node of this name is already defined")
                     }
-                    Some(name) if name.is_empty() => errs.push(None, k.span, "a node name must not be empty"),
+                    Some("") => errs.push(None, k.span, "a node name must not be empty"),
                     Some(name) => raw.push((name.to_string(), k.span, v)),
                     None => errs.push(None, k.span, "a node name must be a string"),
                 }
