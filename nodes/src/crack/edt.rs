@@ -43,8 +43,7 @@ fn envelope(f: &[f64], lab: &[u32], periodic: bool, out: &mut [f64], out_lab: &m
             }
             let qp = q as f64 + (k * n as i64) as f64;
             // Pop parabolas hidden by the new one.
-            loop {
-                let Some(&r) = s.pos.last() else { break };
+            while let Some(&r) = s.pos.last() {
                 let fr = *s.val.last().unwrap();
                 let x = ((fq + qp * qp) - (fr + r * r)) / (2.0 * (qp - r));
                 if x <= *s.z.last().unwrap() {

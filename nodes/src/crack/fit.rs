@@ -394,12 +394,12 @@ mod tests {
         m[2] = 0;
         m[12] = 1;
         let l = watershed(&e, w, h, &m, false);
-        for j in 0..w * h {
+        for (j, &lj) in l.iter().enumerate() {
             let x = j % w;
             if x < 7 {
-                assert_eq!(l[j], 0, "x {x}");
+                assert_eq!(lj, 0, "x {x}");
             } else if x > 7 {
-                assert_eq!(l[j], 1, "x {x}");
+                assert_eq!(lj, 1, "x {x}");
             }
         }
     }

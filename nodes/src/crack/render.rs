@@ -232,7 +232,8 @@ pub(crate) fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams) -> Ve
 
     // Border texels (a 4-neighbour belongs to another cell) and the cell
     // adjacency, collected row by row in order, then sorted.
-    let rows: Vec<(Vec<bool>, Vec<(u32, u32)>)> = (0..h)
+    type RowScan = (Vec<bool>, Vec<(u32, u32)>);
+    let rows: Vec<RowScan> = (0..h)
         .into_par_iter()
         .map(|y| {
             let mut is_border = vec![false; w];
