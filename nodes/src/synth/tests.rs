@@ -3,7 +3,7 @@
 
 use super::procedural::{boxes, sinusoid, step, tangent_wave};
 use super::*;
-use crate::{BtfSource, Direction};
+use crate::Direction;
 use std::f64::consts::TAU;
 
 const F32_EPS: f64 = f32::EPSILON as f64;
@@ -461,4 +461,35 @@ fn fast_shadow_verdicts_rarely_differ_from_exact_ray_marching() {
     assert!(shadowed > total / 10, "{shadowed} of {total}");
     // The documented bound of the shortcut: at most 1 sample in 10^4.
     assert!(disagree * 10_000 <= total, "{disagree} of {total} ({shadowed} shadowed)");
+}
+
+/// Benchmark (not a check): `cargo test -p meso-nodes --lib -- --ignored --nocapture bench_`
+/// prints the synthesis time of a 128x128 x 81x81 RGB BTF from the shipped
+/// gravel photograph; `nodes/examples/bench_synth.rs` does the same in release.
+#[test]
+#[ignore]
+fn bench_synthesis_of_a_128_texel_bonn_btf() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/data/gravel.png");
+    let img = ::image::open(&path).unwrap().to_luma16();
+    let (w, h) = img.dimensions();
+    let data = img.pixels().map(|p| p.0[0] as f32 / 65535.0).collect();
+    let height = Image::from_data(w as usize, h as usize, 1, data);
+    let brdf = Brdf::Mix(vec![
+        (1.0, Brdf::Lambertian { albedo: [0.55, 0.5, 0.45] }),
+        (1.0, Brdf::Ward { specular: [0.08; 3], alpha_x: 0.15, alpha_y: 0.3 }),
+    ]);
+    for fast in [false, true] {
+        let mut p = SynthParams::new(128, 128, brdf.clone());
+        p.depth = 4.0;
+        p.flat = false;
+        p.fast_shadows = fast;
+        let t = std::time::Instant::now();
+        let out = synthesize(&inputs(&height), &Sampling::bonn81(), &Sampling::bonn81(), &p).unwrap();
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "synth 128x128 x 81x81 x RGB (fast_shadows {fast}): {s:.2} s on {} threads",
+            rayon::current_num_threads()
+        );
+        assert_eq!(out.btf.data().len(), 128 * 128 * 81 * 81 * 3);
+    }
 }
