@@ -53,7 +53,8 @@
 //!   shared verdict of the texel centres when all 16 around its cell agree,
 //!   and is ray-marched only otherwise; a shadow feature narrower than that
 //!   4 x 4 neighbourhood (or a facet's own grazing self-shadow) can then be
-//!   missed: on a rough random field about 1 sample in 10^4.
+//!   missed: about 1 to 2 samples in 10^4 on rough fields (a random field
+//!   in the tests, the gravel photograph at 32 x 32 texels, depth 2).
 //! * **Noise**, if `noise > 0`, is Gaussian with that standard deviation,
 //!   added after exposure, not clamped, drawn from `Rng::stream(seed, texel)`
 //!   in (view, light, channel) order: identical at any thread count.
@@ -137,7 +138,7 @@ pub struct SynthParams {
     /// Decide self-shadowing of visible points off texel centres from the
     /// shared per-texel verdicts where all 16 neighbours agree (module docs),
     /// instead of an exact shadow ray for each. Faster; on very rough fields
-    /// a few samples in 10^5 differ. Default: false (exact).
+    /// about 1-2 samples in 10^4 differ. Default: false (exact).
     #[serde(default)]
     pub fast_shadows: bool,
     /// Refuse outputs larger than this many bytes (each BTF). Default: 8 GiB.
