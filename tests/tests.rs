@@ -83,13 +83,14 @@ fn a_small_pipeline_is_exact_cached_and_thread_count_independent() {
     assert_eq!(first.status("compressed"), Some(Status::Ran));
     let m = first.node("compressed").unwrap().metrics.clone().unwrap();
     // Rank one per channel plus the mean: only half-float rounding remains
-    // (relative 2^-11 of values below 0.6/pi).
-    assert!(m["rmse"] < 2e-4, "rmse {}", m["rmse"]);
+    // (relative 2^-11 of values below 0.6).
+    assert!(m["rmse"] < 1e-3, "rmse {}", m["rmse"]);
     assert!(m["compression_ratio"] > 1.0);
 
-    // The rendered plane under a 30 degree light is albedo/pi * cos 30 deg.
+    // The rendered plane under a 30 degree light reads albedo * cos 30 deg
+    // (Synth stores pi f cos(theta_l), so a flat Lambertian reads albedo cos).
     let img = meso::nodes::formats::read_image(&a.path().join("out/render.exr"), &Default::default()).unwrap();
-    let expected = [0.6f32, 0.4, 0.2].map(|a| a / std::f32::consts::PI * 30f32.to_radians().cos());
+    let expected = [0.6f32, 0.4, 0.2].map(|a| a * 30f32.to_radians().cos());
     for px in img.data().chunks(3) {
         for c in 0..3 {
             assert!((px[c] - expected[c]).abs() < 2e-3, "{px:?} vs {expected:?}");

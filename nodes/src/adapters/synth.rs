@@ -24,6 +24,10 @@ pub struct SynthNodeParams {
     pub noise: f64,
     #[serde(default)]
     pub seed: u64,
+    /// Shared per-texel shadow verdicts instead of one exact ray per sample
+    /// (faster; differs in about 1-2 samples per 10^4). Default false.
+    #[serde(default)]
+    pub fast_shadows: bool,
     #[serde(default)]
     pub views: SamplingSpec,
     #[serde(default)]
@@ -42,6 +46,7 @@ impl SynthNodeParams {
             noise: self.noise,
             seed: self.seed,
             flat: false,
+            fast_shadows: self.fast_shadows,
             memory_budget: budget,
             ..SynthParams::new(self.width, self.height, self.brdf.clone())
         }
