@@ -5,6 +5,7 @@
 use super::*;
 use crate::btf::{Direction, Sampling, DEFAULT_MEMORY_BUDGET};
 use crate::rng::Rng;
+use crate::synth::{synthesize, Brdf, SynthInputs, SynthParams};
 
 /// Shading model of the test renderer, in the BTF convention (BRDF x cos):
 /// `I = (albedo + ks (n.h)^shininess) max(0, n.l)` for a texel lit by `l`;
@@ -207,8 +208,100 @@ fn assert_all_finite(f: &HeightFeatures) {
     assert!(f.metrics.0.values().all(|v| v.is_finite()), "{:?}", f.metrics);
 }
 
-/// Gravel, 4x downsampled to 128 x 128, 6 texel widths deep (about 5 mm of
-/// relief at 0.8 mm per texel), Bonn 81 lights, 2% ambient in shadows.
+/// The shipped gravel photograph as a one-channel image in [0, 1].
+fn gravel_image() -> Image {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/data/gravel.png");
+    let img = image::open(path).expect("examples/data/gravel.png").to_luma8();
+    let data = img.pixels().map(|p| p[0] as f32 / 255.0).collect();
+    Image::from_data(img.width() as usize, img.height() as usize, 1, data)
+}
+
+/// Ground truth from `synth`: gravel resampled to 128 x 128 texels, 6 texel
+/// widths deep (about 5 mm of relief at 0.8 mm per texel over a 10 cm
+/// sample), an albedo map varying in [0.5, 0.9], Bonn 81 lights, top view,
+/// exact shadows. Returns (median normal error in degrees over texels lit in
+/// most images, RMS height error after removing the best-fit plane / range)
+/// for each integrator asked for.
+fn synth_gravel_case(brdf: Brdf, label: &str, methods: &[Integration]) -> Vec<(f64, f64)> {
+    let hmap = gravel_image();
+    let mut rng = Rng::new(29);
+    let alb: Vec<f32> = (0..hmap.width() * hmap.height())
+        .flat_map(|_| {
+            let a = 0.5 + 0.4 * rng.f64();
+            [a * 0.9, a, a * 0.8].map(|v| v as f32)
+        })
+        .collect();
+    let alb = Image::from_data(hmap.width(), hmap.height(), 3, alb);
+    let mut sp = SynthParams::new(128, 128, brdf);
+    sp.depth = 6.0;
+    sp.flat = false;
+    let views = Sampling::custom("top", vec![Direction::new(0.0, 0.0)]);
+    let inputs = SynthInputs { height: &hmap, tangents: None, albedo: Some(&alb) };
+    let out = synthesize(&inputs, &views, &Sampling::bonn81(), &sp).unwrap();
+    let (w, h) = (out.btf.width(), out.btf.height());
+    let z: Vec<f64> = out.truth.height.data().iter().map(|&v| v as f64).collect();
+    let normals: Vec<[f64; 3]> =
+        out.truth.normals.data().chunks(3).map(|n| [n[0] as f64, n[1] as f64, n[2] as f64]).collect();
+    // Lit: the top-view sample is positive (synth has no inter-reflections).
+    let nl = out.btf.lights().len();
+    let lit: Vec<usize> = (0..w * h).map(|j| out.btf.reflectance(1, j).iter().filter(|&&v| v > 0.0).count()).collect();
+    methods
+        .iter()
+        .map(|&method| {
+            let p = HeightParams { sh_order: 0, integration: method, ..HeightParams::default() };
+            let f = height_features(&out.btf, &p).unwrap();
+            assert_all_finite(&f);
+            let errors: Vec<f64> = (0..w * h)
+                .filter(|&j| 2 * lit[j] > nl)
+                .map(|j| {
+                    let px = f.photometric.pixel(j % w, j / w);
+                    angle_deg(normals[j], [px[0], px[1], px[2]])
+                })
+                .collect();
+            let med = median(errors.clone());
+            let herr = rms_after_plane(&heights_of(&f), &z, w, h) / range(&z);
+            eprintln!(
+                "synth gravel {label}, {method:?}: {} of {} texels lit in most images, median normal error {med:.3} deg, \
+                 height RMS error after plane {:.3}% of range {:.2}, curl_rms {:.4}, used_mean {:.1}",
+                errors.len(),
+                w * h,
+                100.0 * herr,
+                range(&z),
+                f.metrics.get("curl_rms").unwrap(),
+                f.metrics.get("used_mean").unwrap(),
+            );
+            (med, herr)
+        })
+        .collect()
+}
+
+#[test]
+fn synth_gravel_lambertian_is_recovered_within_3_degrees_and_5_percent() {
+    let brdf = Brdf::Lambertian { albedo: [1.0; 3] };
+    let r = synth_gravel_case(brdf, "lambertian", &[Integration::CentralPeriodic, Integration::Central]);
+    for (med, herr) in r {
+        assert!(med <= 3.0, "median normal error {med} deg");
+        assert!(herr <= 0.05, "height error {herr}");
+    }
+}
+
+#[test]
+fn synth_gravel_mildly_glossy_is_recovered_within_3_degrees_and_5_percent() {
+    // Diffuse albedo map plus a Blinn-Phong lobe: specular 0.05, exponent 30
+    // (peak about 0.24 in BTF units against a diffuse 0.5-0.9).
+    let brdf = Brdf::Mix(vec![
+        (1.0, Brdf::Lambertian { albedo: [1.0; 3] }),
+        (1.0, Brdf::BlinnPhong { specular: [0.05; 3], exponent: 30.0 }),
+    ]);
+    let r = synth_gravel_case(brdf, "blinn-phong", &[Integration::CentralPeriodic, Integration::Central]);
+    for (med, herr) in r {
+        assert!(med <= 3.0, "median normal error {med} deg");
+        assert!(herr <= 0.05, "height error {herr}");
+    }
+}
+
+/// The same gravel through the test renderer of this file (free borders,
+/// one-sided border normals, 2% ambient light in shadows).
 fn gravel_case(shading: Shading, label: &str) -> (f64, f64) {
     let (z, w, h) = gravel(4, 6.0);
     let albedo = random_albedo(w * h, 11);
@@ -217,42 +310,35 @@ fn gravel_case(shading: Shading, label: &str) -> (f64, f64) {
     let f = height_features(&truth.btf, &p).unwrap();
     assert_all_finite(&f);
     let nl = truth.btf.lights().len();
-    let ps = f.photometric.clone();
     let errors: Vec<f64> = (0..w * h)
         .filter(|&j| 2 * truth.lit[j] > nl)
         .map(|j| {
-            let px = ps.pixel(j % w, j / w);
+            let px = f.photometric.pixel(j % w, j / w);
             angle_deg(truth.normals[j], [px[0], px[1], px[2]])
         })
         .collect();
     let med = median(errors.clone());
-    let zr = heights_of(&f);
-    let herr = rms_after_plane(&zr, &z, w, h) / range(&z);
+    let herr = rms_after_plane(&heights_of(&f), &z, w, h) / range(&z);
     eprintln!(
-        "gravel {label}: {} of {} texels lit in most images, median normal error {med:.3} deg, \
-         height RMS error after plane {:.3}% of range {:.2}, curl_rms {:.4}, used_mean {:.1}",
+        "test-renderer gravel {label}: {} of {} texels lit in most images, median normal error {med:.3} deg, \
+         height RMS error after plane {:.3}% of range {:.2}",
         errors.len(),
         w * h,
         100.0 * herr,
         range(&z),
-        f.metrics.get("curl_rms").unwrap(),
-        f.metrics.get("used_mean").unwrap(),
     );
     (med, herr)
 }
 
 #[test]
-fn gravel_lambertian_is_recovered_within_3_degrees_and_5_percent() {
-    let (med, herr) = gravel_case(Shading::Lambert, "lambertian");
-    assert!(med <= 3.0, "median normal error {med} deg");
-    assert!(herr <= 0.05, "height error {herr}");
-}
-
-#[test]
-fn gravel_mildly_glossy_is_recovered_within_3_degrees_and_5_percent() {
-    let (med, herr) = gravel_case(Shading::BlinnPhong { ks: 0.25, shininess: 30.0 }, "blinn-phong");
-    assert!(med <= 3.0, "median normal error {med} deg");
-    assert!(herr <= 0.05, "height error {herr}");
+fn test_renderer_gravel_with_ambient_is_recovered_for_both_brdfs() {
+    for (shading, label) in
+        [(Shading::Lambert, "lambertian"), (Shading::BlinnPhong { ks: 0.25, shininess: 30.0 }, "blinn-phong")]
+    {
+        let (med, herr) = gravel_case(shading, label);
+        assert!(med <= 3.0, "{label}: median normal error {med} deg");
+        assert!(herr <= 0.05, "{label}: height error {herr}");
+    }
 }
 
 /// A smooth bumpy surface with a known answer, small and fast.

@@ -48,8 +48,17 @@ pub enum RenderError {
     EmptySource { width: usize, height: usize, views: usize, lights: usize },
     #[error("image index (view {view}, light {light}) out of range for {views} views and {lights} lights")]
     Index { view: usize, light: usize, views: usize, lights: usize },
-    #[error("compared images differ in shape: {a_width}x{a_height}x{a_channels} and {b_width}x{b_height}x{b_channels}")]
-    ShapeMismatch { a_width: usize, a_height: usize, a_channels: usize, b_width: usize, b_height: usize, b_channels: usize },
+    #[error(
+        "compared images differ in shape: {a_width}x{a_height}x{a_channels} and {b_width}x{b_height}x{b_channels}"
+    )]
+    ShapeMismatch {
+        a_width: usize,
+        a_height: usize,
+        a_channels: usize,
+        b_width: usize,
+        b_height: usize,
+        b_channels: usize,
+    },
 }
 
 /// A directional light: where it comes from (surface frame) and its intensity.
@@ -247,7 +256,13 @@ impl Scene {
                 let lon = n[1].atan2(n[0]);
                 let t = if colat.sin() > 1e-9 { [-lon.sin(), lon.cos(), 0.0] } else { [1.0, 0.0, 0.0] };
                 let a = TAU / (self.tiles * self.tex_w as f64);
-                Some(Hit { col: wrap(lon.rem_euclid(TAU) / a, self.tex_w), row: wrap(colat / a, self.tex_h), t, b: cross(n, t), n })
+                Some(Hit {
+                    col: wrap(lon.rem_euclid(TAU) / a, self.tex_w),
+                    row: wrap(colat / a, self.tex_h),
+                    t,
+                    b: cross(n, t),
+                    n,
+                })
             }
         }
     }
@@ -259,7 +274,8 @@ impl Scene {
         let mut img = Image::zeros(self.w, self.h, ch);
         let (views, lights) = (src.views(), src.lights());
         // On the plane every pixel shares the local directions and so the weights.
-        let plane_weights = (self.shape == Shape::Plane && shade).then(|| self.weights(views, lights, self.view, |w| w));
+        let plane_weights =
+            (self.shape == Shape::Plane && shade).then(|| self.weights(views, lights, self.view, |w| w));
         img.data_mut().par_chunks_mut(self.w * ch).enumerate().for_each(|(py, row)| {
             let mut buf = vec![0.0f32; ch];
             let mut acc = vec![0.0f64; ch];

@@ -40,7 +40,13 @@ fn interpolation_bound(s: &Sampling, d: [f64; 3]) -> f64 {
 fn plane_under_a_sampled_light_equals_albedo_times_cos() {
     let (btf, albedo) = lambertian(5, 4, 0.8);
     let light = Direction::new(45.0, 60.0);
-    let p = RenderParams::new(12, 9, Shape::Plane, Direction::new(0.0, 0.0), vec![Light { direction: light, intensity: 2.0 }]);
+    let p = RenderParams::new(
+        12,
+        9,
+        Shape::Plane,
+        Direction::new(0.0, 0.0),
+        vec![Light { direction: light, intensity: 2.0 }],
+    );
     let img = render(&btf, &p).unwrap();
     let cos = light.vector()[2];
     for py in 0..9 {
@@ -61,7 +67,8 @@ fn plane_from_the_zenith_tiles_the_view_light_image() {
     let (btf, _) = lambertian(4, 3, 0.5);
     let (v, l) = (0, 17);
     let direction = btf.lights().direction(l);
-    let mut p = RenderParams::new(8, 6, Shape::Plane, Direction::new(0.0, 0.0), vec![Light { direction, intensity: 1.0 }]);
+    let mut p =
+        RenderParams::new(8, 6, Shape::Plane, Direction::new(0.0, 0.0), vec![Light { direction, intensity: 1.0 }]);
     p.texels_per_pixel = 1.0;
     let img = render(&btf, &p).unwrap();
     let slice = view_light_image(&btf, v, l).unwrap();
@@ -77,7 +84,13 @@ fn plane_from_the_zenith_tiles_the_view_light_image() {
 fn plane_under_an_unsampled_light_stays_within_the_interpolation_bound() {
     let (btf, albedo) = lambertian(3, 3, 1.0);
     for light in [Direction::new(37.0, 101.0), Direction::new(8.0, 20.0), Direction::new(66.0, 333.0)] {
-        let p = RenderParams::new(3, 3, Shape::Plane, Direction::new(0.0, 0.0), vec![Light { direction: light, intensity: 1.0 }]);
+        let p = RenderParams::new(
+            3,
+            3,
+            Shape::Plane,
+            Direction::new(0.0, 0.0),
+            vec![Light { direction: light, intensity: 1.0 }],
+        );
         let img = render(&btf, &p).unwrap();
         let bound = interpolation_bound(btf.lights(), light.vector());
         assert!(bound > 0.01, "the light must fall between samples");
@@ -190,9 +203,14 @@ fn renders_are_identical_at_any_thread_count() {
         20,
         Shape::Sphere,
         Direction::new(60.0, 10.0),
-        vec![Light { direction: Direction::new(30.0, 300.0), intensity: 1.0 }, Light { direction: Direction::new(70.0, 90.0), intensity: 0.5 }],
+        vec![
+            Light { direction: Direction::new(30.0, 300.0), intensity: 1.0 },
+            Light { direction: Direction::new(70.0, 90.0), intensity: 0.5 },
+        ],
     );
-    let run = |n: usize| rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| render(&btf, &rp).unwrap());
+    let run = |n: usize| {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap().install(|| render(&btf, &rp).unwrap())
+    };
     let (a, b) = (run(1), run(2));
     assert!(a.data().iter().zip(b.data()).all(|(x, y)| x.to_bits() == y.to_bits()));
     assert!(a.data().iter().any(|&x| x > 0.0));

@@ -227,7 +227,9 @@ mod tests {
     /// on a step of 1e-4 of the ray length.
     fn brute_first_hit(f: &HeightField, o: [f64; 3], d: [f64; 3], t_len: f64) -> Option<f64> {
         let n = 200_000;
-        (0..=n).map(|k| t_len * k as f64 / n as f64).find(|&t| o[2] + t * d[2] <= f.bilinear(o[0] + t * d[0], o[1] + t * d[1]))
+        (0..=n)
+            .map(|k| t_len * k as f64 / n as f64)
+            .find(|&t| o[2] + t * d[2] <= f.bilinear(o[0] + t * d[0], o[1] + t * d[1]))
     }
 
     #[test]

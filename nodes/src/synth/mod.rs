@@ -626,8 +626,7 @@ pub fn synthesize(
     } else {
         None
     };
-    let tables: Vec<ShadowTable> =
-        lights.vectors().par_iter().map(|&l| ShadowTable::new(surface.field(), l)).collect();
+    let tables: Vec<ShadowTable> = lights.vectors().par_iter().map(|&l| ShadowTable::new(surface.field(), l)).collect();
     let (nv, nl) = (views.len(), lights.len());
     let scale = params.exposure * PI;
     let brdf = &params.brdf;

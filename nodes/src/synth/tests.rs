@@ -135,7 +135,10 @@ fn bilinear(hs: &[f64], w: usize, h: usize, u: f64, v: f64) -> f64 {
     let at = |i: f64, j: f64| hs[(j.rem_euclid(h as f64) as usize) * w + i.rem_euclid(w as f64) as usize];
     let (i, j) = (u.floor(), v.floor());
     let (a, b) = (u - i, v - j);
-    at(i, j) * (1.0 - a) * (1.0 - b) + at(i + 1.0, j) * a * (1.0 - b) + at(i, j + 1.0) * (1.0 - a) * b + at(i + 1.0, j + 1.0) * a * b
+    at(i, j) * (1.0 - a) * (1.0 - b)
+        + at(i + 1.0, j) * a * (1.0 - b)
+        + at(i, j + 1.0) * (1.0 - a) * b
+        + at(i + 1.0, j + 1.0) * a * b
 }
 
 #[test]
@@ -152,13 +155,15 @@ fn shadows_appear_only_where_the_height_field_occludes_the_light() {
     p.flat = false;
     let out = synthesize(&inputs(&img), &views, &lights, &p).unwrap();
     let hs: Vec<f64> = out.truth.height.data().iter().map(|&x| x as f64).collect();
-    let (lo, hi) = (hs.iter().copied().fold(f64::INFINITY, f64::min), hs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    let (lo, hi) =
+        (hs.iter().copied().fold(f64::INFINITY, f64::min), hs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
     // Marching error of the clearance: at most dstep * (max slope 4 + cot 60 deg) < 0.25.
     let dstep = 0.04;
     let near_wall = |u: f64, v: f64| {
         let d = |x: f64, e: f64| (x.rem_euclid(w as f64) - e).abs();
         let inside_span = |x: f64| (5.5..=16.5).contains(&x.rem_euclid(w as f64));
-        (inside_span(v) && (d(u, 7.5) < 2.5 || d(u, 13.5) < 2.5)) || (inside_span(u) && (d(v, 7.5) < 2.5 || d(v, 13.5) < 2.5))
+        (inside_span(v) && (d(u, 7.5) < 2.5 || d(u, 13.5) < 2.5))
+            || (inside_span(u) && (d(v, 7.5) < 2.5 || d(v, 13.5) < 2.5))
     };
     let (mut lit, mut shadowed, mut skipped) = (0, 0, 0);
     for y in 0..h {
@@ -266,7 +271,10 @@ fn visible_points_move_as_parallax_predicts_on_a_step() {
                 let p = surface.visible_point(x, 1, view);
                 let (u, z) = row_hit(&hs, w, 1, x, theta, plus);
                 let du = p.u.rem_euclid(w as f64) - u.rem_euclid(w as f64);
-                assert!(du.abs() < 1e-9 && (p.z - z).abs() < 1e-9 && (p.v - 1.0).abs() < 1e-9, "{theta_deg} {phi} x{x}: {p:?} {u} {z}");
+                assert!(
+                    du.abs() < 1e-9 && (p.z - z).abs() < 1e-9 && (p.v - 1.0).abs() < 1e-9,
+                    "{theta_deg} {phi} x{x}: {p:?} {u} {z}"
+                );
                 // Off the walls the shift is the plain parallax z tan(theta) towards the viewer.
                 if (z.abs() - 2.0).abs() < 1e-12 {
                     let sign = if plus { 1.0 } else { -1.0 };
@@ -297,8 +305,10 @@ fn a_tangent_angle_rotates_the_brdf_about_the_normal() {
     let mut tang = Image::zeros(w, h, 1);
     tang.data_mut().iter_mut().for_each(|t| *t = (a_deg as f64).to_radians() as f32);
     let base = Sampling::rings(2, 60.0);
-    let rotated =
-        Sampling::custom("rot", base.directions().iter().map(|d| Direction::new(d.theta_deg, d.phi_deg - a_deg)).collect());
+    let rotated = Sampling::custom(
+        "rot",
+        base.directions().iter().map(|d| Direction::new(d.theta_deg, d.phi_deg - a_deg)).collect(),
+    );
     let brdf = Brdf::AshikhminShirley { diffuse: [0.2; 3], specular: [0.1; 3], nu: 5.0, nv: 300.0 };
     let mut p = SynthParams::new(w, h, brdf);
     p.flat = false;
@@ -379,7 +389,10 @@ fn bad_inputs_are_reported_with_their_numbers() {
     assert!(matches!(synthesize(&bad_albedo, &s, &s, &p), Err(SynthError::MapSize { map: "albedo", width: 3, .. })));
     let mut nan = img.clone();
     nan.set(2, 1, 0, f32::NAN);
-    assert_eq!(synthesize(&inputs(&nan), &s, &s, &p).unwrap_err(), SynthError::NonFinite { map: "height", x: 2, y: 1, channel: 0 });
+    assert_eq!(
+        synthesize(&inputs(&nan), &s, &s, &p).unwrap_err(),
+        SynthError::NonFinite { map: "height", x: 2, y: 1, channel: 0 }
+    );
     let grazing = Sampling::custom("g", vec![Direction::new(90.0, 0.0)]);
     assert!(matches!(synthesize(&inputs(&img), &grazing, &s, &p), Err(SynthError::Direction { axis: "view", .. })));
     let mut q = p.clone();
@@ -394,9 +407,12 @@ fn bad_inputs_are_reported_with_their_numbers() {
 
 #[test]
 fn params_parse_from_ron_with_defaults() {
-    let p: SynthParams = ron::from_str("(width: 64, height: 32, depth: 4.0, brdf: Lambertian(albedo: (0.8, 0.7, 0.6)))").unwrap();
+    let p: SynthParams =
+        ron::from_str("(width: 64, height: 32, depth: 4.0, brdf: Lambertian(albedo: (0.8, 0.7, 0.6)))").unwrap();
     assert_eq!(p, SynthParams { depth: 4.0, ..SynthParams::new(64, 32, Brdf::Lambertian { albedo: [0.8, 0.7, 0.6] }) });
-    assert!(ron::from_str::<SynthParams>("(width: 1, height: 1, brdf: Lambertian(albedo: (1, 1, 1)), dept: 2.0)").is_err());
+    assert!(
+        ron::from_str::<SynthParams>("(width: 1, height: 1, brdf: Lambertian(albedo: (1, 1, 1)), dept: 2.0)").is_err()
+    );
 }
 
 #[test]
