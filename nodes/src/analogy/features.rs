@@ -114,10 +114,8 @@ pub fn btf_features(btf: &Btf, method: &BtfFeatureMethod, seed: u64) -> Result<I
                     }
                 }
             }
-            let names: Vec<String> = chosen
-                .iter()
-                .flat_map(|&r| (0..c).map(move |ch| format!("v{}l{}c{ch}", r / nl, r % nl)))
-                .collect();
+            let names: Vec<String> =
+                chosen.iter().flat_map(|&r| (0..c).map(move |ch| format!("v{}l{}c{ch}", r / nl, r % nl))).collect();
             Ok(Image::from_data(btf.width(), btf.height(), chosen.len() * c, data).with_names(names))
         }
     }
@@ -182,7 +180,8 @@ fn greedy_images(btf: &Btf, count: usize) -> Vec<usize> {
             .unwrap();
         chosen.push(r);
         // New basis vector: image r minus its projection on the basis.
-        let mut u: Vec<f64> = (0..n * c).map(|i| btf.reflectance(i % c, i / c)[r] as f64 - mean[(i % c) * a + r]).collect();
+        let mut u: Vec<f64> =
+            (0..n * c).map(|i| btf.reflectance(i % c, i / c)[r] as f64 - mean[(i % c) * a + r]).collect();
         for b in &basis {
             let dot: f64 = u.iter().zip(b).map(|(x, y)| x * y).sum();
             for (x, y) in u.iter_mut().zip(b) {

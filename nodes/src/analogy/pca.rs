@@ -9,10 +9,10 @@
 
 use super::AnalogyError;
 use crate::rng::Rng;
+use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
 use faer::linalg::matmul::matmul;
-use faer::diag::Diag;
 use faer::{Accum, Mat, MatRef, Par};
 use rayon::prelude::*;
 
@@ -174,12 +174,8 @@ fn eigen_desc(a: &Mat<f64>, what: &'static str) -> Result<(Vec<f64>, Mat<f64>), 
     let n = a.nrows();
     let mut s = Diag::<f64>::zeros(n);
     let mut u = Mat::<f64>::zeros(n, n);
-    let mut buf = MemBuffer::new(self_adjoint_evd_scratch::<f64>(
-        n,
-        ComputeEigenvectors::Yes,
-        Par::Seq,
-        Default::default(),
-    ));
+    let mut buf =
+        MemBuffer::new(self_adjoint_evd_scratch::<f64>(n, ComputeEigenvectors::Yes, Par::Seq, Default::default()));
     self_adjoint_evd(a.as_ref(), s.as_mut(), Some(u.as_mut()), Par::Seq, MemStack::new(&mut buf), Default::default())
         .map_err(|_| AnalogyError::NoConvergence { what })?;
     let vals: Vec<f64> = (0..n).rev().map(|i| s[i]).collect();
@@ -332,12 +328,17 @@ mod tests {
         let (n, d) = (SUPER + 100, EXACT_MAX_DIM + 2);
         let x = data(n, d, 2);
         let run = |threads| {
-            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| {
-                pca_rows(n, d, 4, 1, |i, row| row.copy_from_slice(&x[i * d..(i + 1) * d])).unwrap()
-            })
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| pca_rows(n, d, 4, 1, |i, row| row.copy_from_slice(&x[i * d..(i + 1) * d])).unwrap())
         };
         let (a, b) = (run(1), run(2));
-        assert_eq!(a.basis.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), b.basis.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            a.basis.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            b.basis.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
         assert_eq!(a.mean, b.mean);
     }
 }

@@ -124,3 +124,49 @@ fn analogy_edits_of_a_synthetic_btf_approach_the_rendered_truth() {
         assert!(e_result < e_nn, "{name}: {e_result} vs nearest neighbour {e_nn}");
     }
 }
+
+/// Prints the copy-paste and band-shift RMSE for a few parameter choices
+/// (a tuning aid, not a check): `cargo test -p meso-nodes --lib sweep -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn analogy_parameter_sweep_on_the_synthetic_btf() {
+    let mut ha = gravel(SIZE as u32).with_names(["h"]);
+    ha.data_mut().iter_mut().for_each(|v| *v = (*v * 255.0).round() / 255.0);
+    let btf_a = render(&ha);
+    let fa = height_features(&ha, DEPTH as f32).unwrap();
+    let ap = btf_features(&btf_a, &BtfFeatureMethod::Pca { components: 16 }, 0).unwrap();
+    let edits: [(&str, fn(usize, usize) -> (usize, usize)); 2] = [("band", band_shift), ("paste", copy_paste)];
+    let cases: Vec<(String, Image, Btf)> = edits
+        .iter()
+        .map(|(n, f)| {
+            let hb = edit(&ha, f);
+            let truth = render(&hb);
+            (n.to_string(), height_features(&hb, DEPTH as f32).unwrap(), truth)
+        })
+        .collect();
+    let mut variants: Vec<(String, AnalogyParams)> = Vec::new();
+    for kappa in [1.0, 5.0, 20.0] {
+        for strip in [16, 48] {
+            for fw in [1.0, 4.0] {
+                let mut p = AnalogyParams { kappa, strip_rows: strip, feature_weight: fw, ..Default::default() };
+                p.source.max_levels = 3;
+                p.source.min_level_size = 8;
+                variants.push((format!("kappa {kappa} strip {strip} fw {fw}"), p));
+            }
+        }
+    }
+    let mut pm = AnalogyParams { method: SearchMethod::PatchMatch, iterations: 8, ..Default::default() };
+    pm.source.max_levels = 3;
+    pm.source.min_level_size = 8;
+    variants.push(("patchmatch 8".into(), pm));
+    for (label, p) in variants {
+        let idx = prepare_source(&fa, &ap, &p.source).unwrap();
+        let mut line = label.clone();
+        for (n, fb, truth) in &cases {
+            let map = synthesize(&idx, fb, &p).unwrap();
+            let e = rmse(&apply_to_btf(&map, &btf_a).unwrap(), truth) / rmse(&btf_a, truth);
+            line += &format!("  {n} {e:.3}");
+        }
+        println!("{line}");
+    }
+}

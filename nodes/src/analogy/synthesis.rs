@@ -74,7 +74,9 @@ pub struct AnalogyParams {
     /// neighbour is closer by more than a factor (1 + 2^-level kappa) in
     /// distance (Hertzmann eq. in sec. 3.2; level 0 is the finest). Default: 1. Range 0..=100.
     pub kappa: f32,
-    /// Weight of the feature terms (A vs B) relative to the appearance terms (A' vs B'). Default: 1. Range 0..=100.
+    /// Weight of the feature terms (A vs B) relative to the appearance terms (A' vs B');
+    /// both appearance spaces are normalised to unit mean square. Default: 4 (on the synthetic
+    /// BTF scenarios 4 gives about 0.75 of the RMSE of 1). Range 0..=100.
     pub feature_weight: f32,
     /// Nearest neighbours of B(q) in A fetched from the kd-tree and ranked by the
     /// full feature distance. Default: 4. Range 1..=64.
@@ -95,7 +97,7 @@ impl Default for AnalogyParams {
             radius: 1,
             coarse_radius: 1,
             kappa: 1.0,
-            feature_weight: 1.0,
+            feature_weight: 4.0,
             ann_candidates: 4,
             strip_rows: 16,
             iterations: 4,
@@ -236,7 +238,12 @@ fn coherence_sets(a: &Image, ap: &Image, k: usize) -> Vec<u32> {
     if k == 0 {
         return Vec::new();
     }
-    let key: Vec<f32> = a.data().chunks(a.channels()).zip(ap.data().chunks(ap.channels())).flat_map(|(x, y)| x.iter().chain(y).copied()).collect();
+    let key: Vec<f32> = a
+        .data()
+        .chunks(a.channels())
+        .zip(ap.data().chunks(ap.channels()))
+        .flat_map(|(x, y)| x.iter().chain(y).copied())
+        .collect();
     let dim = a.channels() + ap.channels();
     let tree = KdTree::build(&key, dim);
     let rows: Vec<Vec<u32>> = (0..n)
@@ -323,7 +330,11 @@ impl Level<'_> {
         let kp = self.kp;
         for o in 0..self.offsets.len() {
             if mask & (1 << o) != 0 {
-                d += dist_bounded(&bq[o * kp..(o + 1) * kp], &s[self.nc + o * kp..self.nc + (o + 1) * kp], f32::INFINITY);
+                d += dist_bounded(
+                    &bq[o * kp..(o + 1) * kp],
+                    &s[self.nc + o * kp..self.nc + (o + 1) * kp],
+                    f32::INFINITY,
+                );
             }
         }
         d
@@ -332,7 +343,8 @@ impl Level<'_> {
     /// Source texel p shifted by -o, if inside.
     fn shifted(&self, p: u32, o: (isize, isize)) -> Option<u32> {
         let (x, y) = ((p as usize % self.sw) as isize - o.0, (p as usize / self.sw) as isize - o.1);
-        (x >= 0 && y >= 0 && (x as usize) < self.sw && (y as usize) < self.sh).then(|| (y as usize * self.sw + x as usize) as u32)
+        (x >= 0 && y >= 0 && (x as usize) < self.sw && (y as usize) < self.sh)
+            .then(|| (y as usize * self.sw + x as usize) as u32)
     }
 
     /// Gathers B'(q + o) = A'(S(q + o)) for the offsets where `s_of(x, y,
@@ -346,7 +358,8 @@ impl Level<'_> {
             let inside = xx >= 0 && yy >= 0 && (xx as usize) < self.tw && (yy as usize) < self.th;
             let (xx, yy) = (xx.clamp(0, self.tw as isize - 1) as usize, yy.clamp(0, self.th as isize - 1) as usize);
             if let Some(s) = s_of(xx, yy, inside) {
-                bq[o * self.kp..(o + 1) * self.kp].copy_from_slice(self.ap.pixel(s as usize % self.sw, s as usize / self.sw));
+                bq[o * self.kp..(o + 1) * self.kp]
+                    .copy_from_slice(self.ap.pixel(s as usize % self.sw, s as usize / self.sw));
                 mask |= 1 << o;
             }
         }
@@ -516,7 +529,8 @@ fn scanline(lv: &Level, strip_rows: usize) -> Vec<u32> {
                     }
                     let (nx, ny) = ((qx + off.0) as usize, (qy + off.1) as usize);
                     let sn = out[(ny - y0) * tw + nx];
-                    let set = std::iter::once(sn).chain(lv.kcoh[sn as usize * lv.k..(sn as usize + 1) * lv.k].iter().copied());
+                    let set = std::iter::once(sn)
+                        .chain(lv.kcoh[sn as usize * lv.k..(sn as usize + 1) * lv.k].iter().copied());
                     for c in set {
                         if let Some(c) = lv.shifted(c, off) {
                             if !cands.contains(&c) {
@@ -597,8 +611,10 @@ fn patchmatch(lv: &Level, init: Vec<u32>, l: usize, p: &AnalogyParams) -> Vec<u3
                     let (cx, cy) = ((best.1 as usize % lv.sw) as isize, (best.1 as usize / lv.sw) as isize);
                     let mut radius = lv.sw.max(lv.sh) as isize;
                     while radius >= 1 {
-                        let rx = (cx + rng.below(2 * radius as usize + 1) as isize - radius).clamp(0, lv.sw as isize - 1);
-                        let ry = (cy + rng.below(2 * radius as usize + 1) as isize - radius).clamp(0, lv.sh as isize - 1);
+                        let rx =
+                            (cx + rng.below(2 * radius as usize + 1) as isize - radius).clamp(0, lv.sw as isize - 1);
+                        let ry =
+                            (cy + rng.below(2 * radius as usize + 1) as isize - radius).clamp(0, lv.sh as isize - 1);
                         others.push((ry as usize * lv.sw + rx as usize) as u32);
                         radius /= 2;
                     }
@@ -627,7 +643,8 @@ pub fn synthesize(idx: &SourceIndex, b: &Image, p: &AnalogyParams) -> Result<Coo
         return Err(AnalogyError::Channels { what: "target feature", want: idx.feature.channels, got: b.channels() });
     }
     let bb = idx.feature.project(b)?;
-    let levels = idx.levels().min(pyramid::level_count(b.width(), b.height(), idx.params.min_level_size, idx.params.max_levels));
+    let levels =
+        idx.levels().min(pyramid::level_count(b.width(), b.height(), idx.params.min_level_size, idx.params.max_levels));
     let bp = pyramid::build(&bb, levels);
     let mut coarse: Option<Vec<u32>> = None;
     for l in (0..levels).rev() {

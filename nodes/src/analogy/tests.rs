@@ -93,7 +93,8 @@ fn shifted_and_copy_pasted_targets_recover_the_known_source_coordinates() {
     let (b, truth) = remap(&a, 48, 48, |x, y| if inside(x, y) { (x + 20, y - 20) } else { (x, y) });
     let map = run(&a, &b, &small_params());
     let interior = |x: usize, y: usize| {
-        let near_edge = (5..27).contains(&x) && (23..41).contains(&y) && !((11..21).contains(&x) && (29..35).contains(&y));
+        let near_edge =
+            (5..27).contains(&x) && (23..41).contains(&y) && !((11..21).contains(&x) && (29..35).contains(&y));
         !near_edge && (2..46).contains(&x) && (2..46).contains(&y)
     };
     let r = recovered(&map, &truth, interior);
@@ -190,9 +191,8 @@ fn results_are_identical_at_one_and_two_threads() {
     let (b, _) = remap(&a, 40, 40, |x, y| ((x * 3 / 2) % 40, (y + x / 4) % 40));
     for method in [SearchMethod::Coherence, SearchMethod::PatchMatch] {
         let p = AnalogyParams { method, strip_rows: 8, ..small_params() };
-        let go = |threads| {
-            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| run(&a, &b, &p))
-        };
+        let go =
+            |threads| rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| run(&a, &b, &p));
         assert_eq!(go(1), go(2), "{method:?}");
     }
 }
@@ -233,7 +233,10 @@ fn coord_maps_gather_images_rows_and_btfs_and_survive_the_cache_encoding() {
     let gathered = apply_to_image(&map, &img).unwrap();
     assert_eq!(gathered, out.image(2, 3));
     let rows: Vec<f32> = (0..8).map(|i| i as f32).collect();
-    assert_eq!(apply_to_rows(&map, &rows, 2).unwrap(), vec![2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 0.0, 1.0, 0.0, 1.0, 2.0, 3.0]);
+    assert_eq!(
+        apply_to_rows(&map, &rows, 2).unwrap(),
+        vec![2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 0.0, 1.0, 0.0, 1.0, 2.0, 3.0]
+    );
 }
 
 #[test]
