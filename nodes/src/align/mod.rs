@@ -33,7 +33,7 @@ pub use frames::Frames;
 pub use reparam::{reparameterize, restore};
 
 use crate::rng::Rng;
-use crate::sh::wigner::{mat_mul, nearest_rotation, real_wigner, transpose, Mat3, IDENTITY};
+use crate::sh::wigner::{exp_so3, mat_mul, mat_vec, nearest_rotation, real_wigner, rot_z, transpose, Mat3, IDENTITY};
 use crate::sh::{sh_len, Hemisphere, Projector};
 use crate::Btf;
 use correlate::{argmax_grid, GridWorkspace, PreparedFactors};
@@ -348,8 +348,13 @@ fn align_cluster(
     (reference, history)
 }
 
-/// Rotates a cluster's frames so their correlation-weighted mean is the
-/// identity; returns the removed rotation `G` (frames become `R G^T`).
+/// Removes a cluster's global rotation (the gauge freedom `R_x -> R_x G^T`,
+/// `a -> G a`): afterwards the correlation-weighted mean normal is as close
+/// to `+z` as the frames allow, and the weighted mean of the doubled tangent
+/// azimuths is zero. Doubled angles make the centring immune to half-turn
+/// twists between texels, which a BRDF symmetric under a half turn about its
+/// normal (Ashikhmin-Shirley, Ward) leaves undetermined per texel; a plain
+/// rotation average would then be degenerate. Returns `G`.
 fn center_frames(members: &[usize], rotations: &mut [Mat3], correlations: &[f64]) -> Mat3 {
     let mut m = [[0.0; 3]; 3];
     for &x in members {
@@ -360,12 +365,38 @@ fn center_frames(members: &[usize], rotations: &mut [Mat3], correlations: &[f64]
             }
         }
     }
-    let g = nearest_rotation(&m);
-    let gt = transpose(&g);
+    // d = M^T e_z: the reference-frame direction that maps closest to +z.
+    let d = [m[2][0], m[2][1], m[2][2]];
+    let dn = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    if !(dn > 1e-12) {
+        return IDENTITY;
+    }
+    let d = [d[0] / dn, d[1] / dn, d[2] / dn];
+    // Minimal rotation taking e_z to d.
+    let axis = [-d[1], d[0], 0.0];
+    let s = (axis[0] * axis[0] + axis[1] * axis[1]).sqrt();
+    let angle = s.atan2(d[2]);
+    let rmin = if s > 1e-15 {
+        exp_so3([axis[0] / s * angle, axis[1] / s * angle, 0.0])
+    } else if d[2] > 0.0 {
+        IDENTITY
+    } else {
+        exp_so3([std::f64::consts::PI, 0.0, 0.0])
+    };
+    let (mut zr, mut zi) = (0.0, 0.0);
+    for &x in members {
+        let w = correlations[x].max(0.0);
+        let t = mat_vec(&rotations[x], mat_vec(&rmin, [1.0, 0.0, 0.0]));
+        let phi = t[1].atan2(t[0]);
+        zr += w * (2.0 * phi).cos();
+        zi += w * (2.0 * phi).sin();
+    }
+    let tau = if zr.hypot(zi) > 1e-12 { -0.5 * zi.atan2(zr) } else { 0.0 };
+    let gt = mat_mul(&rmin, &rot_z(tau));
     for &x in members {
         rotations[x] = mat_mul(&rotations[x], &gt);
     }
-    g
+    transpose(&gt)
 }
 
 /// Seeded choice of a texel among those with above-median norm (so the

@@ -64,7 +64,9 @@ fn algorithm_1_recovers_the_rotations_of_rotated_copies() {
     for c in &out.correlations {
         assert!((c - norm).abs() < 1e-6 * norm, "{c} vs {norm}");
     }
-    // Centering: the mean frame is the identity.
+    // Centering: the reference direction mapped closest to +z on average is the
+    // reference's own normal, i.e. the third row of sum_x R_x is along +z
+    // (all correlations are equal here, so weights do not matter).
     let mut m = [[0.0; 3]; 3];
     for r in &out.rotations {
         for i in 0..3 {
@@ -73,7 +75,7 @@ fn algorithm_1_recovers_the_rotations_of_rotated_copies() {
             }
         }
     }
-    assert!(rotation_angle(&nearest_rotation(&m)) < 1e-9);
+    assert!(m[2][0].abs() < 1e-9 * m[2][2] && m[2][1].abs() < 1e-9 * m[2][2] && m[2][2] > 0.0, "{m:?}");
 }
 
 #[test]

@@ -346,7 +346,7 @@ mod tests {
         // f = z^2 + x on the upper hemisphere; its mirror image is z^2 + x on
         // the whole sphere, a band-2 polynomial the Gauss rule projects exactly.
         let l = 4;
-        let q = Quadrature::gauss_sphere(l + 1, 2 * l + 1);
+        let q = Quadrature::gauss_sphere(l + 2, 2 * l + 1); // even: no node on the horizon
         let full = Projector::new(l, &q);
         let f = |d: &[f64; 3]| d[2] * d[2] + d[0];
         let exact = full.project(&q.dirs.iter().map(f).collect::<Vec<_>>()).unwrap();
