@@ -115,7 +115,7 @@ fn main() {
     let count = 4000;
     let funcs: Vec<ShFactors> = (0..count)
         .map(|_| {
-            let r = euler_zyz(rng.f64() * 6.28, rng.f64() * 0.8, rng.f64() * 6.28);
+            let r = euler_zyz(rng.f64() * std::f64::consts::TAU, rng.f64() * 0.8, rng.f64() * std::f64::consts::TAU);
             reference.rotated(&real_wigner(p.band, &r), false)
         })
         .collect();

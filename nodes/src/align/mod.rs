@@ -33,7 +33,7 @@ pub use frames::Frames;
 pub use reparam::{reparameterize, restore};
 
 use crate::rng::Rng;
-use crate::sh::wigner::{exp_so3, mat_mul, mat_vec, nearest_rotation, real_wigner, rot_z, transpose, Mat3, IDENTITY};
+use crate::sh::wigner::{exp_so3, mat_mul, mat_vec, real_wigner, rot_z, transpose, Mat3, IDENTITY};
 use crate::sh::{sh_len, Hemisphere, Projector};
 use crate::Btf;
 use correlate::{argmax_grid, GridWorkspace, PreparedFactors};
@@ -368,7 +368,7 @@ fn center_frames(members: &[usize], rotations: &mut [Mat3], correlations: &[f64]
     // d = M^T e_z: the reference-frame direction that maps closest to +z.
     let d = [m[2][0], m[2][1], m[2][2]];
     let dn = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-    if !(dn > 1e-12) {
+    if dn.is_nan() || dn <= 1e-12 {
         return IDENTITY;
     }
     let d = [d[0] / dn, d[1] / dn, d[2] / dn];

@@ -97,9 +97,7 @@ fn solve_spd(m: &[[f64; 3]; 3], g: [f64; 3]) -> Option<[f64; 3]> {
     for i in 0..3 {
         for j in 0..=i {
             let mut s = m[i][j];
-            for k in 0..j {
-                s -= l[i][k] * l[j][k];
-            }
+            s -= (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
             if i == j {
                 if s <= 0.0 || !s.is_finite() {
                     return None;

@@ -2,6 +2,7 @@
 //! known answer (rotated copies of one reference), independent of `synth`.
 
 use super::*;
+use crate::sh::wigner::nearest_rotation;
 use crate::sh::wigner::{euler_zyz, rotation_angle};
 use crate::Sampling;
 

@@ -4,6 +4,7 @@
 //! sampling; no shadows or parallax, so all variance comes from the frames.
 
 use super::*;
+use crate::sh::wigner::nearest_rotation;
 use crate::sh::wigner::{euler_zyz, mat_vec, rotation_angle};
 use crate::Sampling;
 

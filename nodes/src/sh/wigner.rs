@@ -566,8 +566,8 @@ mod tests {
         let l = 5;
         let mut rng = Rng::new(15);
         let c: Vec<f64> = (0..sh_len(l)).map(|_| rng.normal()).collect();
-        let v = [0.2, 0.7, -0.4];
-        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] as f64).sqrt();
+        let v: [f64; 3] = [0.2, 0.7, -0.4];
+        let n: f64 = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
         let (x, y, z) = (v[0] / n, v[1] / n, v[2] / n);
         let phi = y.atan2(x);
         let mut total = Complex64::new(0.0, 0.0);
@@ -581,7 +581,7 @@ mod tests {
                 let q = p[band * (band + 1) / 2 + am];
                 // Complex Y_l^m with the Condon-Shortley phase.
                 let y = if m >= 0 {
-                    let s = if am % 2 == 0 { 1.0 } else { -1.0 };
+                    let s = if am.is_multiple_of(2) { 1.0 } else { -1.0 };
                     Complex64::from_polar(s * q, m as f64 * phi)
                 } else {
                     Complex64::from_polar(q, m as f64 * phi)
