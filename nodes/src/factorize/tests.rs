@@ -448,3 +448,27 @@ fn block_and_tensor_methods_match_numpy_sklearn_and_tensorly_within_two_percent(
         assert!((rms - r).abs() <= 0.02 * r, "{name}: ours {rms}, reference {r}");
     }
 }
+
+#[test]
+fn evaluate_reports_consistent_figures() {
+    let b = synthetic(8, 6, 3, 13);
+    let d = decorrelate(&b, ColourModel::Pca).unwrap();
+    let f = factorize(&d, &global(3)).unwrap();
+    let m = evaluate(&b, &f, 0.5, &EvalOptions { samples: 100, images: 2, seed: 1 });
+    let (e, rms) = rmse(&b, &f);
+    assert_eq!(m.get("rmse"), Some(e));
+    assert_eq!(m.get("rms_error"), Some(rms));
+    let raw = (b.texels() * b.angular() * 3 * 2) as f64;
+    assert_eq!(m.get("raw_half_bytes"), Some(raw));
+    // 3 channels x (3 + mean) components x ((48 + 133) halves + f32 scale) + colour transform
+    let stored = (3 * 4 * ((48 + 133) * 2 + 4) + 56) as f64;
+    assert_eq!(m.get("stored_bytes"), Some(stored));
+    assert!((m.get("compression_ratio").unwrap() - raw / stored).abs() < 1e-12);
+    let peak = b.data().iter().fold(0f32, |a, x| a.max(x.abs())) as f64;
+    assert!((m.get("psnr_db").unwrap() - 20.0 * (peak / rms).log10()).abs() < 1e-9);
+    for k in ["decode_ns_per_element", "decode_ns_per_image", "decode_ns_per_image_batched", "fit_seconds"] {
+        assert!(m.get(k).unwrap() > 0.0, "{k}");
+    }
+    // the dissertation RMSE averages per-texel RMS values, so it is at most the plain RMS (Jensen)
+    assert!(e <= rms * (1.0 + 1e-12));
+}
