@@ -6,6 +6,7 @@
 //! Model codes follow btflib's numbering of the Bonn DFMF colour models
 //! (/work/shared/formats/bonn-btf.md §4.3) so a global factorization can be
 //! exported as DFMF: 0 RGB, 1 YUV, 3 PCA, 11 Ylog U/Y V/Y.
+#![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
 use crate::linalg::{sym_eigen, LinalgError};
 use crate::{Btf, BtfError};

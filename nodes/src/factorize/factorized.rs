@@ -4,6 +4,7 @@
 //! (dissertation §4.4: "all data values will be stored as half precision")
 //! and kept in memory as the f32 values of those halves, so decoding reads
 //! f32 while the stored and encoded form is exactly the halves.
+#![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
 use crate::decorrelate::{ColourModel, ColourTransform};
 use crate::{BtfSource, Direction, Sampling};
@@ -302,6 +303,7 @@ impl Factorized {
         match &self.repr {
             Repr::Blocks(chans) => {
                 // per image, per channel: column cluster and per-row-cluster scaled angular vectors
+                #[allow(clippy::type_complexity)]
                 let cols: Vec<Vec<(usize, Vec<Vec<f32>>)>> = pairs
                     .iter()
                     .map(|&(v, li)| {
@@ -404,6 +406,9 @@ impl BtfSource for Factorized {
         self.decode_images(&[(v, l)], out);
     }
 }
+
+/// One DFMF channel: `(U row-major (V L) x k, SV row-major texels x k, k)`.
+pub type DfmfChannel = (Vec<f32>, Vec<f32>, usize);
 
 // ---- engine value: lossless encoding (halves as u16 bits) ----
 
@@ -639,7 +644,7 @@ impl Factorized {
     /// `(U, SV, k)` with U = (V L) x k angular factor and SV = texels x k
     /// spatial factor (the stored scale folded into SV), the mean already one
     /// of the k components (DFMF has no mean field). `None` for other methods.
-    pub fn dfmf_factors(&self) -> Option<Vec<(Vec<f32>, Vec<f32>, usize)>> {
+    pub fn dfmf_factors(&self) -> Option<Vec<DfmfChannel>> {
         let Repr::Blocks(chans) = &self.repr else { return None };
         chans
             .iter()

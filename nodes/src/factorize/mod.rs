@@ -19,7 +19,7 @@ mod metrics;
 pub mod stream;
 mod tensor;
 
-pub use factorized::{local_indices, to_half, Block, ChannelBlocks, ChannelTucker, Factorized, Repr};
+pub use factorized::{local_indices, to_half, Block, ChannelBlocks, ChannelTucker, DfmfChannel, Factorized, Repr};
 pub use metrics::{evaluate, rmse, EvalOptions};
 pub use tensor::{Arrangement, TUCKER_TOL};
 

@@ -154,8 +154,8 @@ impl LinOp for StreamOp<'_> {
 }
 
 /// Global factorization of a streamed BTF (channels already in the space of
-/// `transform`): per channel one pass for the mean and 2 (power_iters + 1)
-/// + 1 passes of the randomized SVD. Peak memory: one chunk of
+/// `transform`): per channel one pass for the mean and 2 power_iters + 3
+/// passes of the randomized SVD. Peak memory: one chunk of
 /// `chunk_rows` x (V L) f32 plus the factors.
 pub fn factorize_stream(
     src: &dyn RowSource,

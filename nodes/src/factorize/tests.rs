@@ -1,3 +1,4 @@
+#![allow(clippy::needless_range_loop)]
 use super::*;
 use crate::decorrelate::{decorrelate, ColourModel};
 use crate::linalg::{singular_values, thin_svd};

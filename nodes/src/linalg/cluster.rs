@@ -7,6 +7,7 @@
 //! index, an empty cluster is re-seeded with the row that is currently worst
 //! represented (lowest row index on ties), and sums run in f64 per cluster
 //! in row order.
+#![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
 use super::{exact_svd, truncated_svd, LinalgError, RowMat, Solver};
 use crate::rng::Rng;
@@ -81,7 +82,7 @@ pub fn kmeans_once(a: &RowMat, k: usize, iterations: usize, seed: u64) -> Cluste
             }
         }
         let (_, pick, nb) = chosen.expect("at least one trial");
-        centres.row_mut(c).copy_from_slice(&a.row(pick).to_vec());
+        centres.row_mut(c).copy_from_slice(a.row(pick));
         best = nb;
     }
     let mut labels = vec![0u32; n];

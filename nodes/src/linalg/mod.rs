@@ -111,7 +111,10 @@ pub fn mul_t(a: &RowMat, y: MatRef<'_, f32>) -> RowMat {
 }
 
 /// Thin SVD in f64, sequential (deterministic). Singular values nonincreasing.
-pub fn thin_svd(a: MatRef<'_, f64>) -> Result<(Mat<f64>, Vec<f64>, Mat<f64>), LinalgError> {
+/// `(U, singular values, V)`.
+pub type Svd = (Mat<f64>, Vec<f64>, Mat<f64>);
+
+pub fn thin_svd(a: MatRef<'_, f64>) -> Result<Svd, LinalgError> {
     let (m, n) = a.shape();
     let size = m.min(n);
     let mut u = Mat::<f64>::zeros(m, size);
@@ -215,10 +218,11 @@ fn take_cols(m: &RowMat, k: usize) -> RowMat {
 }
 
 /// Which algorithm computes a truncated SVD.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Solver {
     /// Exact for small matrices (min side <= 512 or rank near the min side),
     /// randomized otherwise.
+    #[default]
     Auto,
     /// Full SVD in f64, then truncated. O(n m min(n, m)).
     Exact,
@@ -230,12 +234,6 @@ pub enum Solver {
     /// E/M steps span exactly the subspaces of orthogonal (subspace)
     /// iteration, so `iterations` plays the role of power iterations.
     EmPca { iterations: usize },
-}
-
-impl Default for Solver {
-    fn default() -> Self {
-        Solver::Auto
-    }
 }
 
 /// Singular values below this fraction of the largest are dropped: f32

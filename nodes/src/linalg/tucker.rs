@@ -7,6 +7,7 @@
 //! Tensors are row-major (last mode fastest). Mode products run as faer
 //! products with `Par::Seq` over fixed slices, spread by rayon, so results
 //! do not depend on the thread count.
+#![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
 use super::{truncated_svd, LinalgError, RowMat, Solver};
 use faer::linalg::matmul::matmul;
@@ -231,8 +232,8 @@ mod tests {
         let y = mode_product_t(&x, &dims, 1, &m);
         // y[a, 0, b] = x[a,0,b] + x[a,2,b]; y[a,1,b] = x[a,1,b] + 2 x[a,3,b]
         let at = |a: usize, i: usize, b: usize| x[(a * 4 + i) * 5 + b];
-        assert_eq!(y[(1 * 2) * 5 + 3], at(1, 0, 3) + at(1, 2, 3));
-        assert_eq!(y[(1 * 2 + 1) * 5 + 3], at(1, 1, 3) + 2.0 * at(1, 3, 3));
+        assert_eq!(y[2 * 5 + 3], at(1, 0, 3) + at(1, 2, 3));
+        assert_eq!(y[3 * 5 + 3], at(1, 1, 3) + 2.0 * at(1, 3, 3));
         let y0 = mode_product_t(&x, &dims, 0, &RowMat::from_data(3, 1, vec![1.0, 1.0, 1.0]));
         assert_eq!(y0[7], at(0, 1, 2) + x[20 + 7] + x[40 + 7]);
     }
