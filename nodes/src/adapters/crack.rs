@@ -60,8 +60,10 @@ impl Node for CrackMorph {
     const KIND: &'static str = "CrackMorph";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Morph between two crack patterns (Hungarian site correspondence) at t in [0, 1]";
-    const INPUTS: &'static [Port] =
-        &[Port::new("from", &["CrackPattern"], "pattern at t = 0"), Port::new("to", &["CrackPattern"], "pattern at t = 1")];
+    const INPUTS: &'static [Port] = &[
+        Port::new("from", &["CrackPattern"], "pattern at t = 0"),
+        Port::new("to", &["CrackPattern"], "pattern at t = 1"),
+    ];
     const OUTPUTS: &'static [Port] = PATTERN_OUTPUTS;
     type Params = CrackMorphParams;
 

@@ -11,7 +11,8 @@ pub struct Height;
 impl Node for Height {
     const KIND: &'static str = "Height";
     const VERSION: u32 = 1;
-    const DOC: &'static str = "Height map, mesh normals and occlusion SH of a BTF by photometric stereo and integration";
+    const DOC: &'static str =
+        "Height map, mesh normals and occlusion SH of a BTF by photometric stereo and integration";
     const INPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "a dense BTF")];
     const OUTPUTS: &'static [Port] = &[
         Port::new("features", &["Image"], "channels height nx ny nz occ_sh*"),

@@ -4,8 +4,8 @@
 use super::common::BTF_TYPES;
 use crate::factorize::Factorized;
 use crate::formats::{
-    encode_bdif, encode_dfmf, read_angle_archive, read_bdif, read_dfmf, read_image_stack,
-    ArchiveOptions, BtfMeta, ColorModel, DfmfChannel, DfmfParts, Factors, Scalar,
+    encode_bdif, encode_dfmf, read_angle_archive, read_bdif, read_dfmf, read_image_stack, ArchiveOptions, BtfMeta,
+    ColorModel, DfmfChannel, DfmfParts, Factors, Scalar,
 };
 use crate::Btf;
 use meso_engine::{Ctx, FileInput, Metrics, Node, NodeError, ParamError, Port};
@@ -195,7 +195,11 @@ mod tests {
         }
         for model in [ColourModel::Rgb, ColourModel::Yuv, ColourModel::Pca, ColourModel::LogLumaChroma] {
             let d = decorrelate(&btf, model).unwrap();
-            let params = FactorizeParams { method: Method::Global { rank: Rank::Fixed(3) }, solver: Default::default(), seed: 0 };
+            let params = FactorizeParams {
+                method: Method::Global { rank: Rank::Fixed(3) },
+                solver: Default::default(),
+                seed: 0,
+            };
             let f = factorize(&d, &params).unwrap();
             let dfmf = read_dfmf_bytes(&encode_dfmf(&dfmf_parts(&f).unwrap()).unwrap()).unwrap();
             let (mut a, mut b) = (vec![0f32; 3], vec![0f32; 3]);

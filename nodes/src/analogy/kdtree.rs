@@ -51,7 +51,7 @@ impl Best {
 impl KdTree {
     /// `points.len()` must be a multiple of `dim`.
     pub fn build(points: &[f32], dim: usize) -> Self {
-        assert!(dim > 0 && points.len() % dim == 0, "kd-tree point layout");
+        assert!(dim > 0 && points.len().is_multiple_of(dim), "kd-tree point layout");
         let n = points.len() / dim;
         let mut idx: Vec<u32> = (0..n as u32).collect();
         let mut nodes = Vec::new();

@@ -284,9 +284,9 @@ mod tests {
         for i in 0..n {
             let row = &x[i * d..(i + 1) * d];
             p.project(row, &mut out);
-            for j in 0..d {
+            for (j, (&x, &m)) in row.iter().zip(&p.mean).enumerate() {
                 let rec: f64 = (0..p.components()).map(|c| out[c] * p.basis[c * d + j]).sum();
-                e += (row[j] - p.mean[j] - rec).powi(2);
+                e += (x - m - rec).powi(2);
             }
         }
         e

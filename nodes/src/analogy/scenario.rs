@@ -12,6 +12,9 @@ use crate::btf::{Btf, Sampling};
 use crate::image::Image;
 use crate::synth::{synthesize as render_btf, Brdf, SynthInputs, SynthParams};
 
+/// A known edit: target texel -> source texel.
+type Edit = fn(usize, usize) -> (usize, usize);
+
 const SIZE: usize = 48;
 const DEPTH: f64 = 3.0;
 
@@ -94,7 +97,7 @@ fn analogy_edits_of_a_synthetic_btf_approach_the_rendered_truth() {
     // The swirl rotates the surface, so even the exact warp map applied to the
     // source BTF (the "oracle") is far from the truth: a coordinate map
     // cannot rotate reflectance functions. It is reported, not asserted.
-    let scenarios: [(&str, fn(usize, usize) -> (usize, usize), bool); 3] =
+    let scenarios: [(&str, Edit, bool); 3] =
         [("band shift", band_shift, true), ("copy-paste", copy_paste, true), ("swirl warp", swirl, false)];
     for (name, f, assert) in scenarios {
         let hb = edit(&ha, f);
@@ -135,7 +138,7 @@ fn analogy_parameter_sweep_on_the_synthetic_btf() {
     let btf_a = render(&ha);
     let fa = height_features(&ha, DEPTH as f32).unwrap();
     let ap = btf_features(&btf_a, &BtfFeatureMethod::Pca { components: 16 }, 0).unwrap();
-    let edits: [(&str, fn(usize, usize) -> (usize, usize)); 2] = [("band", band_shift), ("paste", copy_paste)];
+    let edits: [(&str, Edit); 2] = [("band", band_shift), ("paste", copy_paste)];
     let cases: Vec<(String, Image, Btf)> = edits
         .iter()
         .map(|(n, f)| {

@@ -300,10 +300,10 @@ fn a_tangent_angle_rotates_the_brdf_about_the_normal() {
     // On a flat surface, tangent angle a with directions d equals tangent 0 with
     // the directions rotated by -a about the normal.
     let (w, h) = (2, 2);
-    let a_deg = 35.0;
+    let a_deg = 35.0_f64;
     let height = Image::zeros(w, h, 1);
     let mut tang = Image::zeros(w, h, 1);
-    tang.data_mut().iter_mut().for_each(|t| *t = (a_deg as f64).to_radians() as f32);
+    tang.data_mut().iter_mut().for_each(|t| *t = a_deg.to_radians() as f32);
     let base = Sampling::rings(2, 60.0);
     let rotated = Sampling::custom(
         "rot",
