@@ -8,7 +8,8 @@ use meso_engine::{CodecError, Data, Value};
 use std::any::Any;
 use std::sync::Arc;
 
-fn put_sampling(w: &mut Writer, s: &Sampling) {
+/// Cache encoding of a sampling, shared by every value that carries one.
+pub(crate) fn put_sampling(w: &mut Writer, s: &Sampling) {
     w.str(&s.name);
     w.u64(s.len() as u64);
     for d in s.directions() {
@@ -17,7 +18,7 @@ fn put_sampling(w: &mut Writer, s: &Sampling) {
     }
 }
 
-fn get_sampling(r: &mut Reader) -> Result<Sampling, CodecError> {
+pub(crate) fn get_sampling(r: &mut Reader) -> Result<Sampling, CodecError> {
     let name = r.string()?;
     let n = r.len(16)?;
     let mut dirs = Vec::with_capacity(n);

@@ -7,7 +7,7 @@
 #![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
 use crate::decorrelate::{ColourModel, ColourTransform};
-use crate::{BtfSource, Direction, Sampling};
+use crate::{BtfSource, Sampling};
 use half::f16;
 use meso_engine::codec::{Reader, Writer};
 use meso_engine::{CodecError, Data, Value};
@@ -428,21 +428,7 @@ fn get_halves(r: &mut Reader) -> Result<Vec<f32>, CodecError> {
     Ok(b.chunks_exact(2).map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32()).collect())
 }
 
-fn put_sampling(w: &mut Writer, s: &Sampling) {
-    w.str(&s.name);
-    w.u64(s.len() as u64);
-    for d in s.directions() {
-        w.f64(d.theta_deg);
-        w.f64(d.phi_deg);
-    }
-}
-
-fn get_sampling(r: &mut Reader) -> Result<Sampling, CodecError> {
-    let name = r.string()?;
-    let n = r.len(16)?;
-    let dirs = (0..n).map(|_| Ok(Direction::new(r.f64()?, r.f64()?))).collect::<Result<Vec<_>, CodecError>>()?;
-    Ok(Sampling::custom(&name, dirs))
-}
+use crate::values::{get_sampling, put_sampling};
 
 fn bad(reason: &str) -> CodecError {
     CodecError::new("Factorized", reason)

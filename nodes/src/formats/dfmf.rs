@@ -617,25 +617,7 @@ pub fn encode_dfmf(parts: &DfmfParts) -> Result<Vec<u8>, FormatError> {
 
 // ---- engine cache encoding -------------------------------------------------
 
-fn put_sampling(w: &mut Writer, s: &Sampling) {
-    w.str(&s.name);
-    w.u64(s.len() as u64);
-    for d in s.directions() {
-        w.f64(d.theta_deg);
-        w.f64(d.phi_deg);
-    }
-}
-
-fn get_sampling(r: &mut Reader) -> Result<Sampling, CodecError> {
-    let name = r.string()?;
-    let n = r.len(16)?;
-    let mut dirs = Vec::with_capacity(n);
-    for _ in 0..n {
-        let t = r.f64()?;
-        dirs.push(crate::btf::Direction::new(t, r.f64()?));
-    }
-    Ok(Sampling::custom(&name, dirs))
-}
+use crate::values::{get_sampling, put_sampling};
 
 fn put_factors(w: &mut Writer, f: &Factors) {
     match f {
