@@ -19,6 +19,7 @@ pub mod rng;
 pub mod sh;
 pub mod synth;
 pub mod values;
+pub(crate) mod vec3;
 
 pub use adapters::register;
 pub use btf::{Btf, BtfError, BtfSource, Direction, Sampling};

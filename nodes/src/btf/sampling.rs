@@ -2,6 +2,7 @@
 //! sampled on (Bonn 81, UBO dome 151, or any custom list), with the look-ups
 //! that resampling and rendering need.
 
+use crate::vec3::{dot, unit_or_z};
 use serde::{Deserialize, Serialize};
 
 /// One sampled direction: angles in degrees as the formats store them, and
@@ -135,7 +136,7 @@ impl Sampling {
 
     /// Index of the sampled direction closest in angle to `v` (ties: lowest index).
     pub fn nearest(&self, v: [f64; 3]) -> usize {
-        let v = normalize(v);
+        let v = unit_or_z(v);
         let mut best = (0, f64::NEG_INFINITY);
         for (i, d) in self.vectors.iter().enumerate() {
             let c = dot(*d, v);
@@ -151,7 +152,7 @@ impl Sampling {
     /// returns that direction with weight 1). Weights are non-negative and sum
     /// to one, so interpolated data stays inside the range of its samples.
     pub fn interpolate(&self, v: [f64; 3]) -> Vec<(usize, f64)> {
-        let v = normalize(v);
+        let v = unit_or_z(v);
         let mut near: Vec<(usize, f64)> =
             self.vectors.iter().enumerate().map(|(i, d)| (i, dot(*d, v).clamp(-1.0, 1.0).acos())).collect();
         near.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -183,19 +184,6 @@ impl Sampling {
             }
         }
         w
-    }
-}
-
-pub(crate) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-pub(crate) fn normalize(v: [f64; 3]) -> [f64; 3] {
-    let n = dot(v, v).sqrt();
-    if n > 0.0 {
-        [v[0] / n, v[1] / n, v[2] / n]
-    } else {
-        [0.0, 0.0, 1.0]
     }
 }
 

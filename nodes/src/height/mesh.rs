@@ -6,6 +6,7 @@
 //! Here x is the column and y the row; the normals returned are in the
 //! surface frame, whose +y runs up the image (against the row index).
 
+use crate::vec3::{cross, unit_or_z};
 /// Unit normals (+z up), row-major. `periodic` wraps the mesh around the
 /// borders (a tileable height field); otherwise border texels use only the
 /// triangles inside the grid. A plane gives its exact normal everywhere; a
@@ -26,7 +27,7 @@ pub fn mesh_normals(z: &[f64], width: usize, height: usize, periodic: bool) -> V
                 let (p01, p11) = ([0.0, 1.0, z[i01]], [1.0, 1.0, z[i11]]);
                 // Counter-clockwise in (x, y), so the cross product points to +z.
                 for (tri, [a, b, c]) in [([i00, i10, i11], [p00, p10, p11]), ([i00, i11, i01], [p00, p11, p01])] {
-                    let n = unit(cross(sub(b, a), sub(c, a)));
+                    let n = unit_or_z(cross(sub(b, a), sub(c, a)));
                     for &v in &tri {
                         for k in 0..3 {
                             acc[v][k] += n[k];
@@ -38,7 +39,7 @@ pub fn mesh_normals(z: &[f64], width: usize, height: usize, periodic: bool) -> V
     }
     acc.into_iter()
         .map(|v| {
-            let [a, b, c] = unit(v);
+            let [a, b, c] = unit_or_z(v);
             [a, -b, c]
         })
         .collect()
@@ -46,20 +47,6 @@ pub fn mesh_normals(z: &[f64], width: usize, height: usize, periodic: bool) -> V
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
-
-/// Normalised vector, +z for a zero vector.
-fn unit(v: [f64; 3]) -> [f64; 3] {
-    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    if n > 0.0 && n.is_finite() {
-        [v[0] / n, v[1] / n, v[2] / n]
-    } else {
-        [0.0, 0.0, 1.0]
-    }
 }
 
 #[cfg(test)]

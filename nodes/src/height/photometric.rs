@@ -20,6 +20,7 @@
 //! brighter). A texel with fewer than 3 usable samples or a degenerate light
 //! configuration gets the normal +z, albedo 0 and a used count of 0.
 
+use crate::vec3::dot;
 use rayon::prelude::*;
 
 use super::{HeightError, HeightParams};
@@ -275,10 +276,6 @@ impl Fitter {
         let m = norm(b);
         (m.is_finite() && m > 0.0).then_some(b)
     }
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
 fn norm(a: [f64; 3]) -> f64 {

@@ -29,6 +29,7 @@
 //!   Pixels off the sphere are 0.
 
 use crate::btf::BtfSource;
+use crate::vec3::{cross, dot};
 use crate::{Direction, Image, Sampling};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -135,14 +136,6 @@ impl RenderParams {
         }
         Ok(())
     }
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 fn normalized(v: [f64; 3]) -> [f64; 3] {

@@ -7,6 +7,7 @@
 //! as exact ground truth).
 
 use super::SynthError;
+use crate::vec3::dot;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
@@ -190,10 +191,6 @@ impl Brdf {
             }
         }
     }
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
 fn half_vector(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {

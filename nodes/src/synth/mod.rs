@@ -59,6 +59,7 @@
 //!   added after exposure, not clamped, drawn from `Rng::stream(seed, texel)`
 //!   in (view, light, channel) order: identical at any thread count.
 
+use crate::vec3::{cross, dot};
 mod brdf;
 pub mod field;
 pub mod procedural;
@@ -258,14 +259,6 @@ pub struct Surface {
     normals: Vec<[f64; 3]>,
     tangents: Vec<[f64; 3]>,
     albedo: Vec<Rgb>,
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 fn normalized(v: [f64; 3]) -> Option<[f64; 3]> {
