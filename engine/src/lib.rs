@@ -16,6 +16,7 @@ pub mod recipe;
 pub mod registry;
 pub mod run;
 pub mod spanned;
+pub mod sweep;
 pub mod watch;
 
 pub use cache::{CacheError, DiskCache, GcReport};

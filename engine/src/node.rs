@@ -22,18 +22,25 @@ pub struct Port {
     pub optional: bool,
     /// Inputs only: takes a list of references (e.g. several BTFs to blend).
     pub many: bool,
+    /// Inputs only: the node sees the names of the nodes bound to it
+    /// ([`Ctx::input_names`]), so the names are part of its cache key (a
+    /// report that labels rows by node must re-run when a node is renamed).
+    pub named: bool,
     pub doc: &'static str,
 }
 
 impl Port {
     pub const fn new(name: &'static str, types: &'static [&'static str], doc: &'static str) -> Self {
-        Self { name, types, optional: false, many: false, doc }
+        Self { name, types, optional: false, many: false, named: false, doc }
     }
     pub const fn optional(self) -> Self {
         Self { optional: true, ..self }
     }
     pub const fn many(self) -> Self {
         Self { many: true, ..self }
+    }
+    pub const fn named(self) -> Self {
+        Self { named: true, ..self }
     }
 }
 
@@ -139,6 +146,8 @@ impl Progress for NoProgress {
 pub struct Ctx {
     pub(crate) node: String,
     pub(crate) inputs: BTreeMap<String, Vec<Value>>,
+    /// Source node names per input port, for ports declared `named`.
+    pub(crate) names: BTreeMap<String, Vec<String>>,
     pub(crate) outputs: BTreeMap<String, Value>,
     pub(crate) written: Vec<PathBuf>,
     pub(crate) base_dir: PathBuf,
@@ -153,6 +162,7 @@ impl Ctx {
         Self {
             node: "standalone".into(),
             inputs: BTreeMap::new(),
+            names: BTreeMap::new(),
             outputs: BTreeMap::new(),
             written: Vec::new(),
             base_dir: base_dir.to_path_buf(),
@@ -166,6 +176,18 @@ impl Ctx {
     pub fn with_input(mut self, port: &str, value: Value) -> Self {
         self.inputs.entry(port.to_string()).or_default().push(value);
         self
+    }
+
+    /// Sets input `port` with the name of the node it comes from (tests and examples).
+    pub fn with_named_input(mut self, port: &str, name: &str, value: Value) -> Self {
+        self.names.entry(port.to_string()).or_default().push(name.to_string());
+        self.with_input(port, value)
+    }
+
+    /// The names of the nodes bound to a `named` input, in the order of [`Ctx::values`];
+    /// empty for other ports.
+    pub fn input_names(&self, port: &str) -> &[String] {
+        self.names.get(port).map(Vec::as_slice).unwrap_or(&[])
     }
 
     /// The name of the running node, for messages.

@@ -88,6 +88,8 @@ pub struct Source {
 #[derive(Clone, Debug)]
 pub struct Binding {
     pub port: &'static str,
+    /// The port is declared `named`: source names are part of the key.
+    pub named: bool,
     pub sources: Vec<Source>,
 }
 
@@ -210,6 +212,9 @@ fn load_inner(registry: &Registry, path: &Path, text: &str, errs: &mut Errs) -> 
     if let Err((span, msg)) = upgrade(&mut root, version) {
         errs.push(None, span, msg);
         return None;
+    }
+    for (node, span, msg) in crate::sweep::expand(registry, &mut root) {
+        errs.push(node.as_deref(), span, msg);
     }
     let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
     let fields = root.fields().expect("checked struct");
@@ -361,7 +366,7 @@ fn load_inner(registry: &Registry, path: &Path, text: &str, errs: &mut Errs) -> 
                 }
                 sources.push(Source { node: target, port: out.name });
             }
-            inputs.push(Binding { port: port.name, sources });
+            inputs.push(Binding { port: port.name, named: port.named, sources });
         }
 
         // Parameters: a struct value holding only the parameter fields.

@@ -365,6 +365,7 @@ impl<'a> Shared<'a> {
         let fail = |status, key, error: String| Slot { status, seconds: 0.0, key, produced: None, error: Some(error) };
         // Input values and their content hashes, in port order.
         let mut values: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+        let mut names: BTreeMap<String, Vec<String>> = BTreeMap::new();
         let mut hashes = Vec::new();
         for b in &gn.inputs {
             let mut hs = Vec::new();
@@ -375,6 +376,9 @@ impl<'a> Shared<'a> {
                 };
                 let (_, v, h) = p.outputs.iter().find(|(port, ..)| port == s.port).expect("validated output port");
                 values.entry(b.port.to_string()).or_default().push(v.clone());
+                if b.named {
+                    names.entry(b.port.to_string()).or_default().push(self.graph.nodes[s.node].name.clone());
+                }
                 hs.push(*h);
             }
             hashes.push(hs);
@@ -412,6 +416,7 @@ impl<'a> Shared<'a> {
         let mut ctx = Ctx {
             node: gn.name.clone(),
             inputs: values,
+            names,
             outputs: BTreeMap::new(),
             written: Vec::new(),
             base_dir: self.graph.base_dir.clone(),
@@ -494,6 +499,11 @@ fn node_key(graph: &Graph, n: usize, inputs: &[Vec<Hash>]) -> Result<Hash, Strin
         h.update(&(hs.len() as u64).to_le_bytes());
         for x in hs {
             h.update(x.as_bytes());
+        }
+        if b.named {
+            for s in &b.sources {
+                put(&mut h, graph.nodes[s.node].name.as_bytes());
+            }
         }
     }
     for (fi, path) in &gn.files {
