@@ -53,6 +53,19 @@ impl Metrics {
     pub fn get(&self, name: &str) -> Option<f64> {
         self.0.get(name).copied()
     }
+
+    /// Whether a metric is a measured time, by the naming convention every
+    /// node follows: `*_seconds`, `*_ms`, `*_ns` or `*_ns_per_*`. Times are
+    /// noisy, so reports keep them apart from the exact figures and
+    /// `meso run --check` and assertions ignore them unless asked.
+    pub fn is_timing(name: &str) -> bool {
+        name.ends_with("_seconds") || name.ends_with("_ms") || name.ends_with("_ns") || name.contains("_ns_per_")
+    }
+
+    /// The figures that are not timings (see [`Metrics::is_timing`]).
+    pub fn exact(&self) -> impl Iterator<Item = (&str, f64)> {
+        self.0.iter().filter(|(k, _)| !Self::is_timing(k)).map(|(k, v)| (k.as_str(), *v))
+    }
 }
 
 impl Data for Metrics {

@@ -15,6 +15,7 @@ pub mod height;
 pub mod image;
 pub mod linalg;
 pub mod render;
+pub mod report;
 pub mod rng;
 pub mod sh;
 pub mod synth;

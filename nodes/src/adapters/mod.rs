@@ -6,6 +6,7 @@
 pub mod analogy;
 pub mod common;
 pub mod crack;
+pub mod experiment;
 pub mod factorize;
 pub mod features;
 pub mod image;
@@ -37,6 +38,8 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register::<io::SaveBtf>();
     reg.register::<features::Height>();
     reg.register::<features::Align>();
+    reg.register::<experiment::Report>();
+    reg.register::<experiment::Assert>();
     reg.register::<crack::Crack>();
     reg.register::<crack::CrackMorph>();
     reg.register::<crack::CrackFit>();

@@ -1,0 +1,325 @@
+//! Plots of one metric against another, one series per label value (per
+//! method, say), like the dissertation's figures 4.2, 4.4 and 4.7: SVG for
+//! documents and PNG for a quick look, both from the same drawing code.
+//! Log axes plot log10 of the values and label ticks with the values.
+
+use super::table::{number, Table};
+use plotters::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+/// What to plot, as written in a `Report`'s `plots` list.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlotSpec {
+    /// Output path without extension; `.svg` and `.png` are written.
+    pub file: PathBuf,
+    pub x: String,
+    pub y: String,
+    /// The label whose values make the series (a sweep variable, `template` or `node`).
+    #[serde(default = "default_series")]
+    pub series: String,
+    /// Only rows whose labels have these values.
+    #[serde(default)]
+    pub select: BTreeMap<String, String>,
+    #[serde(default)]
+    pub log_x: bool,
+    #[serde(default)]
+    pub log_y: bool,
+    #[serde(default)]
+    pub title: Option<String>,
+    /// Axis labels; by default the metric's name and unit.
+    #[serde(default)]
+    pub x_label: Option<String>,
+    #[serde(default)]
+    pub y_label: Option<String>,
+}
+
+fn default_series() -> String {
+    "template".into()
+}
+
+impl PlotSpec {
+    /// Whether the plot shows a timing (and so differs from run to run).
+    pub fn is_timing(&self) -> bool {
+        meso_engine::Metrics::is_timing(&self.x) || meso_engine::Metrics::is_timing(&self.y)
+    }
+}
+
+/// A plot's points, grouped into series in first-seen order, sorted by x.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Series {
+    pub name: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Why a plot could not be drawn.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("plot {file}: no row has finite `{x}` and `{y}`{log} (rows: {rows})")]
+    NoPoints { file: String, x: String, y: String, log: &'static str, rows: usize },
+    #[error("plot {file}: drawing failed: {reason}")]
+    Draw { file: String, reason: String },
+}
+
+/// The series of `spec` from `table`; points that a log axis cannot show are dropped.
+pub fn series(spec: &PlotSpec, table: &Table) -> Result<Vec<Series>, PlotError> {
+    let mut out: Vec<Series> = Vec::new();
+    for r in table.rows.iter().filter(|r| r.matches(&spec.select)) {
+        let (Some(&x), Some(&y)) = (r.metrics.get(&spec.x), r.metrics.get(&spec.y)) else { continue };
+        let shown = |v: f64, log: bool| v.is_finite() && (!log || v > 0.0);
+        if !shown(x, spec.log_x) || !shown(y, spec.log_y) {
+            continue;
+        }
+        let name = r.label(&spec.series).unwrap_or("(none)").to_string();
+        match out.iter_mut().find(|s| s.name == name) {
+            Some(s) => s.points.push((x, y)),
+            None => out.push(Series { name, points: vec![(x, y)] }),
+        }
+    }
+    if out.is_empty() {
+        return Err(PlotError::NoPoints {
+            file: spec.file.display().to_string(),
+            x: spec.x.clone(),
+            y: spec.y.clone(),
+            log: if spec.log_x || spec.log_y { " (positive on log axes)" } else { "" },
+            rows: table.rows.len(),
+        });
+    }
+    for s in &mut out {
+        s.points.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    }
+    Ok(out)
+}
+
+/// The default axis label: what the metric is and its unit.
+pub fn axis_label(metric: &str) -> String {
+    let known = match metric {
+        "rmse" => Some("RMSE (mean per-texel RMS, linear radiance)"),
+        "psnr_db" => Some("PSNR (dB)"),
+        "compression_ratio" => Some("compression ratio (raw half-float / stored)"),
+        "stored_bytes" => Some("stored size (bytes)"),
+        "fit_seconds" => Some("fit time (s)"),
+        "decode_ns_per_element" => Some("decode cost (ns per sample)"),
+        "decode_ns_per_image" => Some("decode cost (ns per image)"),
+        "decode_ns_per_image_batched" => Some("decode cost, batched (ns per image)"),
+        _ => None,
+    };
+    if let Some(k) = known {
+        return k.to_string();
+    }
+    let unit = if metric.ends_with("_seconds") {
+        " (s)"
+    } else if metric.ends_with("_ms") {
+        " (ms)"
+    } else if metric.ends_with("_ns") || metric.contains("_ns_per_") {
+        " (ns)"
+    } else if metric.ends_with("_bytes") {
+        " (bytes)"
+    } else if metric.ends_with("_db") {
+        " (dB)"
+    } else if metric.ends_with("_deg") {
+        " (degrees)"
+    } else {
+        ""
+    };
+    format!("{}{unit}", metric.replace('_', " "))
+}
+
+const WIDTH: u32 = 800;
+const HEIGHT: u32 = 560;
+
+/// The plot as an SVG document.
+pub fn svg(spec: &PlotSpec, table: &Table) -> Result<String, PlotError> {
+    register_font();
+    let s = series(spec, table)?;
+    let mut out = String::new();
+    {
+        let root = SVGBackend::with_string(&mut out, (WIDTH, HEIGHT)).into_drawing_area();
+        draw(&root, spec, &s).map_err(|e| draw_error(spec, e))?;
+        root.present().map_err(|e| draw_error(spec, e))?;
+    }
+    Ok(out)
+}
+
+/// The plot as a PNG file's bytes.
+pub fn png(spec: &PlotSpec, table: &Table) -> Result<Vec<u8>, PlotError> {
+    register_font();
+    let s = series(spec, table)?;
+    let mut rgb = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (WIDTH, HEIGHT)).into_drawing_area();
+        draw(&root, spec, &s).map_err(|e| draw_error(spec, e))?;
+        root.present().map_err(|e| draw_error(spec, e))?;
+    }
+    let mut bytes = Vec::new();
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut bytes),
+        &rgb,
+        WIDTH,
+        HEIGHT,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| PlotError::Draw { file: spec.file.display().to_string(), reason: e.to_string() })?;
+    Ok(bytes)
+}
+
+fn draw_error(spec: &PlotSpec, e: impl std::fmt::Display) -> PlotError {
+    PlotError::Draw { file: spec.file.display().to_string(), reason: e.to_string() }
+}
+
+/// Both backends lay text out (and the bitmap one draws it) with this font,
+/// DejaVu Sans shipped in nodes/assets, so plots need no system fonts.
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let bytes: &'static [u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .unwrap_or_else(|_| panic!("the shipped DejaVu Sans is a valid font"));
+    });
+}
+
+/// Axis range in plot coordinates (log10 on log axes), padded by 5 %.
+fn range(values: impl Iterator<Item = f64>, log: bool) -> std::ops::Range<f64> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values {
+        let t = if log { v.log10() } else { v };
+        lo = lo.min(t);
+        hi = hi.max(t);
+    }
+    if hi - lo < 1e-12 * hi.abs().max(1.0) {
+        let pad = if log { 0.5 } else { hi.abs().max(1.0) * 0.1 };
+        return lo - pad..hi + pad;
+    }
+    let pad = (hi - lo) * 0.05;
+    lo - pad..hi + pad
+}
+
+fn tick(v: f64, log: bool) -> String {
+    let x = if log { 10f64.powf(v) } else { v };
+    if x != 0.0 && (x.abs() >= 1e5 || x.abs() < 1e-3) {
+        format!("{x:.2e}")
+    } else {
+        let s = format!("{x:.4}");
+        let s = s.trim_end_matches('0').trim_end_matches('.');
+        if s.is_empty() || s == "-" {
+            number(0.0)
+        } else {
+            s.to_string()
+        }
+    }
+}
+
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    spec: &PlotSpec,
+    series: &[Series],
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    root.fill(&WHITE)?;
+    let all = || series.iter().flat_map(|s| s.points.iter());
+    let xr = range(all().map(|p| p.0), spec.log_x);
+    let yr = range(all().map(|p| p.1), spec.log_y);
+    let title = spec.title.clone().unwrap_or_else(|| format!("{} against {}", spec.y, spec.x));
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(84)
+        .build_cartesian_2d(xr, yr)?;
+    let log_note = |log: bool| if log { ", log scale" } else { "" };
+    let x_desc = format!("{}{}", spec.x_label.clone().unwrap_or_else(|| axis_label(&spec.x)), log_note(spec.log_x));
+    let y_desc = format!("{}{}", spec.y_label.clone().unwrap_or_else(|| axis_label(&spec.y)), log_note(spec.log_y));
+    let (lx, ly) = (spec.log_x, spec.log_y);
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .x_label_formatter(&|v| tick(*v, lx))
+        .y_label_formatter(&|v| tick(*v, ly))
+        .label_style(("sans-serif", 14))
+        .axis_desc_style(("sans-serif", 16))
+        .draw()?;
+    let map = |p: &(f64, f64)| (if lx { p.0.log10() } else { p.0 }, if ly { p.1.log10() } else { p.1 });
+    for (i, s) in series.iter().enumerate() {
+        let colour = Palette99::pick(i).to_rgba();
+        let pts: Vec<(f64, f64)> = s.points.iter().map(map).collect();
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), colour.stroke_width(2)))?
+            .label(s.name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled())))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::table::Row;
+    use super::*;
+    use meso_engine::Metrics;
+
+    fn table() -> Table {
+        let mut rows = Vec::new();
+        for (m, k) in [("Global", 1.0), ("Tensor", 2.0)] {
+            for rank in [4.0, 8.0, 16.0] {
+                let mut x = Metrics::new();
+                x.set("compression_ratio", 1000.0 / rank).set("rmse", k * 0.1 / rank).set("fit_seconds", rank);
+                rows.push(Row::new(&format!("s/fit[method={m},rank={rank}]"), &x));
+            }
+        }
+        Table { rows }
+    }
+
+    fn spec() -> PlotSpec {
+        ron::from_str(r#"(file: "p", x: "compression_ratio", y: "rmse", series: "method", log_x: true, log_y: true)"#)
+            .unwrap()
+    }
+
+    #[test]
+    fn series_group_by_label_and_sort_by_x() {
+        let s = series(&spec(), &table()).unwrap();
+        assert_eq!(s.len(), 2);
+        assert_eq!(s[0].name, "Global");
+        assert_eq!(s[1].points, vec![(62.5, 0.0125), (125.0, 0.025), (250.0, 0.05)]);
+        let mut sel = spec();
+        sel.select.insert("method".into(), "Tensor".into());
+        assert_eq!(series(&sel, &table()).unwrap().len(), 1);
+        let mut missing = spec();
+        missing.y = "rmsee".into();
+        let e = series(&missing, &table()).unwrap_err().to_string();
+        assert!(e.contains("no row has finite `compression_ratio` and `rmsee`"), "{e}");
+    }
+
+    #[test]
+    fn svg_and_png_carry_labels_legend_and_units_and_are_deterministic() {
+        let svg = svg(&spec(), &table()).unwrap();
+        for text in ["Global", "Tensor", "RMSE (mean per-texel RMS, linear radiance), log scale", "compression ratio"] {
+            assert!(svg.contains(text), "SVG lacks {text}");
+        }
+        let a = png(&spec(), &table()).unwrap();
+        let b = png(&spec(), &table()).unwrap();
+        assert_eq!(a, b);
+        let img = image::load_from_memory(&a).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (WIDTH, HEIGHT));
+        // Text and series were drawn: many dark and many coloured pixels, not a blank canvas.
+        let dark = img.pixels().filter(|p| p.0.iter().all(|&c| c < 80)).count();
+        let coloured = img.pixels().filter(|p| p.0.iter().max().unwrap() - p.0.iter().min().unwrap() > 100).count();
+        assert!(dark > 2000 && coloured > 500, "dark {dark}, coloured {coloured}");
+    }
+
+    #[test]
+    fn log_ticks_read_as_values() {
+        assert_eq!(tick(2.0, true), "100");
+        assert_eq!(tick(-1.0, true), "0.1");
+        assert_eq!(tick(0.5, false), "0.5");
+        assert_eq!(tick(-4.0, true), "1.00e-4");
+    }
+}
