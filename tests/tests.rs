@@ -105,3 +105,68 @@ fn a_small_pipeline_is_exact_cached_and_thread_count_independent() {
     let (_, bytes_two_threads) = run_small(b.path(), 2);
     assert_eq!(bytes1, bytes_two_threads, "output depends on the thread count");
 }
+
+/// `graphs/compare-compression.ron` at a CI-friendly size: 16x16 texels,
+/// 19 x 19 directions and fewer decode timings instead of 64x64 and 81 x 81, everything else as shipped.
+fn small_compare_compression(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(repo().join("graphs/compare-compression.ron")).unwrap();
+    let small = text
+        .replace("width: 64", "width: 16")
+        .replace("height: 64", "height: 16")
+        .replace("Bonn81", "Rings(rings: 2, max_theta_deg: 75.0)")
+        .replace("samples: 20000, images: 4", "samples: 500, images: 1")
+        .replace("../examples/data/", &format!("{}/examples/data/", repo().display()));
+    assert_ne!(small, text);
+    let path = dir.join("compare-compression.ron");
+    std::fs::write(&path, small).unwrap();
+    path
+}
+
+/// The artefacts of compare-compression that hold no timing.
+const EXACT_ARTEFACTS: &[&str] = &[
+    "compression.csv",
+    "compression.json",
+    "plastic-rmse-vs-ratio.svg",
+    "plastic-rmse-vs-ratio.png",
+    "rough-rmse-vs-ratio.svg",
+    "rough-rmse-vs-ratio.png",
+];
+
+#[test]
+fn compare_compression_writes_identical_exact_artefacts_with_one_and_two_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let recipe = small_compare_compression(dir.path());
+    let e = engine();
+    let graph = e.load(&recipe).unwrap_or_else(|errs| panic!("{errs}"));
+    let mut outs = Vec::new();
+    for threads in [1, 2] {
+        let out = dir.path().join(format!("out{threads}"));
+        let opts = RunOptions { threads: Some(threads), ..RunOptions::new(&out) };
+        // A fresh engine each time: no in-memory cache, every node runs.
+        let r = engine().run(&graph, &opts).unwrap();
+        assert!(!r.failed(), "{:?}", r.nodes.iter().filter_map(|n| n.error.as_ref()).collect::<Vec<_>>());
+        assert_eq!(r.with_status(Status::Cached), Vec::<&str>::new());
+        outs.push(out);
+    }
+    for f in EXACT_ARTEFACTS {
+        let a = std::fs::read(outs[0].join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        let b = std::fs::read(outs[1].join(f)).unwrap();
+        assert!(a == b, "{f} differs between 1 and 2 threads");
+    }
+    // The table has every sweep point: 2 materials x (6 global + 4 spatial + 4 angular + 3 both + 4 tensor).
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(outs[0].join("compression.json")).unwrap()).unwrap();
+    let rows = json.as_array().unwrap();
+    assert_eq!(rows.len(), 2 * 21);
+    assert!(rows.iter().all(|r| r["metrics"].get("fit_seconds").is_none()), "timings stay out of the exact table");
+    // Global SVD error falls with rank on both materials (Eckart-Young).
+    for material in ["plastic", "rough"] {
+        let rmse: Vec<f64> = rows
+            .iter()
+            .filter(|r| r["labels"]["sweep"] == "global" && r["labels"]["material"] == material)
+            .map(|r| r["metrics"]["rmse"].as_f64().unwrap())
+            .collect();
+        assert_eq!(rmse.len(), 6);
+        assert!(rmse.windows(2).all(|w| w[1] < w[0]), "{material}: {rmse:?}");
+    }
+}

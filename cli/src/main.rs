@@ -115,6 +115,16 @@ struct RunArgs {
     /// Memory budget for large allocations, e.g. 8GiB.
     #[arg(long, default_value = "8GiB", value_parser = parse_size)]
     memory_budget: u64,
+    /// Compare the run's exact (non-timing) metrics with this expectation
+    /// file; any difference fails the run (exit code 1).
+    #[arg(long, value_name = "FILE")]
+    check: Option<PathBuf>,
+    /// Relative tolerance for --check (default: exact).
+    #[arg(long, default_value_t = 0.0, requires = "check")]
+    check_tolerance: f64,
+    /// Write the run's exact metrics to this expectation file (for --check).
+    #[arg(long, value_name = "FILE")]
+    write_expected: Option<PathBuf>,
 }
 
 fn parse_size(s: &str) -> Result<u64, String> {
@@ -236,7 +246,8 @@ fn cmd_run(args: &RunArgs) -> ExitCode {
                 print_report(&report);
             }
             print_failures(&report);
-            if report.failed() {
+            let expectation_ok = expectations(args, &report);
+            if report.failed() || !expectation_ok {
                 ExitCode::from(1)
             } else {
                 ExitCode::SUCCESS
@@ -244,6 +255,54 @@ fn cmd_run(args: &RunArgs) -> ExitCode {
         }
         Err(e) => run_error(&e),
     }
+}
+
+/// `--write-expected` and `--check`; false if the check found differences
+/// or a file could not be read or written.
+fn expectations(args: &RunArgs, report: &RunReport) -> bool {
+    use meso_engine::expect;
+    let actual = expect::exact_metrics(report);
+    let mut ok = true;
+    if let Some(path) = &args.write_expected {
+        match meso_engine::fsutil::write_atomic(path, expect::to_json(&actual).as_bytes()) {
+            Ok(()) if !args.quiet => {
+                eprintln!("wrote the exact metrics of {} nodes to {}", actual.len(), path.display())
+            }
+            Ok(()) => {}
+            Err(e) => {
+                eprintln!("error: cannot write {}: {e}", path.display());
+                ok = false;
+            }
+        }
+    }
+    if let Some(path) = &args.check {
+        let expected = match std::fs::read_to_string(path) {
+            Ok(text) => expect::from_json(&text).map_err(|e| format!("{}: {e}", path.display())),
+            Err(e) => Err(format!("cannot read {}: {e}", path.display())),
+        };
+        match expected {
+            Ok(expected) => {
+                let diffs = expect::compare(&expected, &actual, args.check_tolerance);
+                if diffs.is_empty() {
+                    if !args.quiet {
+                        let n: usize = expected.values().map(|m| m.len()).sum();
+                        eprintln!("check: {n} metrics of {} nodes match {}", expected.len(), path.display());
+                    }
+                } else {
+                    eprintln!("error: {} differences from {}:", diffs.len(), path.display());
+                    for d in &diffs {
+                        eprintln!("  {d}");
+                    }
+                    ok = false;
+                }
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                ok = false;
+            }
+        }
+    }
+    ok
 }
 
 fn run_error(e: &RunError) -> ExitCode {

@@ -337,3 +337,54 @@ fn watch_reruns_on_edits_reports_a_broken_recipe_and_recovers() {
     assert!(err.contains("r.ron:"), "the broken recipe is reported: {err}");
     assert!(d.path("out/r/copy2.exr").is_file());
 }
+
+/// A sweep of image scalings with an `Assert` over its metrics.
+const EXPERIMENT: &str = r#"Recipe(
+    version: 2,
+    nodes: {
+        "img": LoadImage(path: "in.png"),
+        "s": Sweep(
+            grid: { "name": ["a", "b"] },
+            nodes: { "save": SaveImage(image: "img", path: "${name}.png") },
+        ),
+        "bound": Assert(metrics: ["s/save"], checks: ["width == 8", "channels == 3"]),
+    },
+    outputs: ["bound"],
+)"#;
+
+#[test]
+fn check_compares_exact_metrics_with_an_expectation_and_names_every_difference() {
+    let d = Dir::new();
+    d.write("x.ron", EXPERIMENT);
+    let out = d.run(&["run", "x.ron", "--quiet", "--write-expected", "expected.json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let expected = std::fs::read_to_string(d.path("expected.json")).unwrap();
+    assert!(expected.contains("\"s/save[name=a]\"") && expected.contains("\"width\": 8"), "{expected}");
+
+    let out = d.run(&["run", "x.ron", "--check", "expected.json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("match expected.json"));
+
+    d.write("wrong.json", &expected.replacen("\"width\": 8", "\"width\": 9", 1));
+    let out = d.run(&["run", "x.ron", "--quiet", "--check", "wrong.json"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("1 differences from wrong.json") && err.contains("width = 8.0, expected 9.0"), "{err}");
+}
+
+#[test]
+fn a_failing_assertion_exits_1_with_one_line_naming_node_metric_bound_and_value_then_the_table() {
+    let d = Dir::new();
+    d.write("x.ron", &EXPERIMENT.replace("width == 8", "width > 8"));
+    let out = d.run(&["run", "x.ron", "--quiet"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let first = err.lines().next().unwrap();
+    assert_eq!(
+        first,
+        "error: node `bound` (Assert) failed: assertion `width > 8` failed: `s/save[name=a]`: width = 8 is not > 8"
+    );
+    let table: Vec<&str> = err.lines().skip(1).take(3).collect();
+    assert!(table[0].starts_with("node") && table[0].contains("width"), "{err}");
+    assert!(table[1].starts_with("s/save[name=a]") && table[2].starts_with("s/save[name=b]"), "{err}");
+}

@@ -10,6 +10,7 @@ pub mod cache;
 pub mod canon;
 pub mod codec;
 pub mod data;
+pub mod expect;
 pub mod fsutil;
 pub mod node;
 pub mod recipe;
