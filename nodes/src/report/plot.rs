@@ -1,9 +1,8 @@
 //! Plots of one metric against another, one series per label value (per
 //! method, say), like the dissertation's figures 4.2, 4.4 and 4.7: SVG for
 //! documents and PNG for a quick look, both from the same drawing code.
-//! Log axes plot log10 of the values and label ticks with the values.
 
-use super::table::{number, Table};
+use super::table::Table;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -34,6 +33,8 @@ pub struct PlotSpec {
     pub x_label: Option<String>,
     #[serde(default)]
     pub y_label: Option<String>,
+    #[serde(default)]
+    pub legend: Legend,
 }
 
 fn default_series() -> String {
@@ -180,7 +181,7 @@ fn register_font() {
     });
 }
 
-/// Axis range in plot coordinates (log10 on log axes), padded by 5 %.
+/// Axis range padded by 5 % (multiplicatively on log axes).
 fn range(values: impl Iterator<Item = f64>, log: bool) -> std::ops::Range<f64> {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in values {
@@ -188,27 +189,42 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> std::ops::Range<f64> {
         lo = lo.min(t);
         hi = hi.max(t);
     }
-    if hi - lo < 1e-12 * hi.abs().max(1.0) {
+    let (lo, hi) = if hi - lo < 1e-12 * hi.abs().max(1.0) {
         let pad = if log { 0.5 } else { hi.abs().max(1.0) * 0.1 };
-        return lo - pad..hi + pad;
+        (lo - pad, hi + pad)
+    } else {
+        let pad = (hi - lo) * 0.05;
+        (lo - pad, hi + pad)
+    };
+    if log {
+        10f64.powf(lo)..10f64.powf(hi)
+    } else {
+        lo..hi
     }
-    let pad = (hi - lo) * 0.05;
-    lo - pad..hi + pad
 }
 
-fn tick(v: f64, log: bool) -> String {
-    let x = if log { 10f64.powf(v) } else { v };
+fn tick(x: f64) -> String {
     if x != 0.0 && (x.abs() >= 1e5 || x.abs() < 1e-3) {
-        format!("{x:.2e}")
+        format!("{x:.1e}")
     } else {
         let s = format!("{x:.4}");
         let s = s.trim_end_matches('0').trim_end_matches('.');
-        if s.is_empty() || s == "-" {
-            number(0.0)
+        if s.is_empty() || s == "-" || s == "-0" {
+            "0".to_string()
         } else {
             s.to_string()
         }
     }
+}
+
+/// Where the legend goes, so that it can be put where the curves are not.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Legend {
+    UpperLeft,
+    #[default]
+    UpperRight,
+    LowerLeft,
+    LowerRight,
 }
 
 fn draw<DB: DrawingBackend>(
@@ -221,42 +237,56 @@ fn draw<DB: DrawingBackend>(
     let xr = range(all().map(|p| p.0), spec.log_x);
     let yr = range(all().map(|p| p.1), spec.log_y);
     let title = spec.title.clone().unwrap_or_else(|| format!("{} against {}", spec.y, spec.x));
-    let mut chart = ChartBuilder::on(root)
-        .caption(title, ("sans-serif", 22))
-        .margin(16)
-        .x_label_area_size(48)
-        .y_label_area_size(84)
-        .build_cartesian_2d(xr, yr)?;
     let log_note = |log: bool| if log { ", log scale" } else { "" };
     let x_desc = format!("{}{}", spec.x_label.clone().unwrap_or_else(|| axis_label(&spec.x)), log_note(spec.log_x));
     let y_desc = format!("{}{}", spec.y_label.clone().unwrap_or_else(|| axis_label(&spec.y)), log_note(spec.log_y));
-    let (lx, ly) = (spec.log_x, spec.log_y);
-    chart
-        .configure_mesh()
-        .x_desc(x_desc)
-        .y_desc(y_desc)
-        .x_label_formatter(&|v| tick(*v, lx))
-        .y_label_formatter(&|v| tick(*v, ly))
-        .label_style(("sans-serif", 14))
-        .axis_desc_style(("sans-serif", 16))
-        .draw()?;
-    let map = |p: &(f64, f64)| (if lx { p.0.log10() } else { p.0 }, if ly { p.1.log10() } else { p.1 });
-    for (i, s) in series.iter().enumerate() {
-        let colour = Palette99::pick(i).to_rgba();
-        let pts: Vec<(f64, f64)> = s.points.iter().map(map).collect();
-        chart
-            .draw_series(LineSeries::new(pts.iter().copied(), colour.stroke_width(2)))?
-            .label(s.name.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
-        chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, colour.filled())))?;
+    let legend = match spec.legend {
+        Legend::UpperLeft => SeriesLabelPosition::UpperLeft,
+        Legend::UpperRight => SeriesLabelPosition::UpperRight,
+        Legend::LowerLeft => SeriesLabelPosition::LowerLeft,
+        Legend::LowerRight => SeriesLabelPosition::LowerRight,
+    };
+    // Log and linear axes are different coordinate types; one body serves all four pairs.
+    macro_rules! body {
+        ($x:expr, $y:expr) => {{
+            let mut chart = ChartBuilder::on(root)
+                .caption(title, ("sans-serif", 22))
+                .margin(16)
+                .x_label_area_size(48)
+                .y_label_area_size(84)
+                .build_cartesian_2d($x, $y)?;
+            chart
+                .configure_mesh()
+                .x_desc(x_desc)
+                .y_desc(y_desc)
+                .x_label_formatter(&|v| tick(*v))
+                .y_label_formatter(&|v| tick(*v))
+                .label_style(("sans-serif", 14))
+                .axis_desc_style(("sans-serif", 16))
+                .draw()?;
+            for (i, s) in series.iter().enumerate() {
+                let colour = Palette99::pick(i).to_rgba();
+                chart
+                    .draw_series(LineSeries::new(s.points.iter().copied(), colour.stroke_width(2)))?
+                    .label(s.name.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                chart.draw_series(s.points.iter().map(|&p| Circle::new(p, 4, colour.filled())))?;
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .position(legend)
+                .draw()?;
+        }};
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()?;
+    match (spec.log_x, spec.log_y) {
+        (true, true) => body!(xr.log_scale(), yr.log_scale()),
+        (true, false) => body!(xr.log_scale(), yr),
+        (false, true) => body!(xr, yr.log_scale()),
+        (false, false) => body!(xr, yr),
+    }
     Ok(())
 }
 
@@ -316,10 +346,11 @@ mod tests {
     }
 
     #[test]
-    fn log_ticks_read_as_values() {
-        assert_eq!(tick(2.0, true), "100");
-        assert_eq!(tick(-1.0, true), "0.1");
-        assert_eq!(tick(0.5, false), "0.5");
-        assert_eq!(tick(-4.0, true), "1.00e-4");
+    fn ticks_read_as_values() {
+        assert_eq!(tick(100.0), "100");
+        assert_eq!(tick(0.1), "0.1");
+        assert_eq!(tick(0.0125), "0.0125");
+        assert_eq!(tick(1e-4), "1.0e-4");
+        assert_eq!(tick(-0.0), "0");
     }
 }
