@@ -12,6 +12,7 @@ pub mod codec;
 pub mod data;
 pub mod fsutil;
 pub mod node;
+mod prune;
 pub mod recipe;
 pub mod registry;
 pub mod run;

@@ -118,6 +118,18 @@ pub trait Node: Send + Sync + 'static {
         Vec::new()
     }
 
+    /// Values of input `port` these parameters never read, as indices into
+    /// the `bound` references the recipe gives (a single reference is index
+    /// 0). The engine drops them from the graph at load time, so whatever
+    /// only they need is left out: never computed, never loaded (e.g. a blend
+    /// input whose weight is below a threshold). The node then sees the kept
+    /// values only, in recipe order, and must derive the same indices from
+    /// its parameters to tell them apart. An `Err` is a recipe error at that
+    /// input (e.g. `bound` differs from the length of a parameter list).
+    fn unused_inputs(_params: &Self::Params, _port: &str, _bound: usize) -> Result<Vec<usize>, String> {
+        Ok(Vec::new())
+    }
+
     /// Does the work: read inputs from `ctx`, set every output.
     fn run(params: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError>;
 }

@@ -389,6 +389,10 @@ fn load_inner(registry: &Registry, path: &Path, text: &str, errs: &mut Errs) -> 
             };
             errs.push(Some(name), span, msg);
         }
+        for (port, msg) in crate::prune::drop_unused_inputs(params.as_ref(), &mut inputs) {
+            let span = input_fields.get(port).map(|f| f.value.span).unwrap_or(kspan);
+            errs.push(Some(name), span, format!("input `{port}`: {msg}"));
+        }
         let mut files = Vec::new();
         for fi in params.files() {
             let resolved = base_dir.join(&fi.path);

@@ -108,6 +108,7 @@ pub(crate) trait ErasedParams: Send + Sync + Debug {
     fn canonical(&self) -> Result<Vec<u8>, CanonError>;
     fn check(&self) -> Result<(), ParamError>;
     fn files(&self) -> Vec<FileInput>;
+    fn unused_inputs(&self, port: &str, bound: usize) -> Result<Vec<usize>, String>;
     fn run(&self, ctx: &mut Ctx) -> Result<(), NodeError>;
 }
 
@@ -143,6 +144,9 @@ impl<N: Node> ErasedParams for Params<N> {
     }
     fn files(&self) -> Vec<FileInput> {
         N::files(&self.0)
+    }
+    fn unused_inputs(&self, port: &str, bound: usize) -> Result<Vec<usize>, String> {
+        N::unused_inputs(&self.0, port, bound)
     }
     fn run(&self, ctx: &mut Ctx) -> Result<(), NodeError> {
         N::run(&self.0, ctx)

@@ -195,9 +195,47 @@ impl Node for Fail {
     }
 }
 
+/// Weighted sum of several lists; a zero weight leaves its input out.
+struct Blend;
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BlendParams {
+    weights: Vec<f64>,
+}
+impl Node for Blend {
+    const KIND: &'static str = "Blend";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "weighted sum; zero weights are never read";
+    const INPUTS: &'static [Port] = &[Port::new("inputs", NUMBERS, "").many()];
+    const OUTPUTS: &'static [Port] = &[Port::new("out", NUMBERS, "")];
+    type Params = BlendParams;
+    fn unused_inputs(p: &BlendParams, _port: &str, bound: usize) -> Result<Vec<usize>, String> {
+        if bound != p.weights.len() {
+            return Err(format!("{bound} references for {} weights", p.weights.len()));
+        }
+        Ok((0..bound).filter(|&i| p.weights[i] == 0.0).collect())
+    }
+    fn run(p: &BlendParams, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let kept: Vec<f64> = p.weights.iter().copied().filter(|w| *w != 0.0).collect();
+        let values = ctx.values("inputs");
+        if values.len() != kept.len() {
+            return Err(NodeError::new(format!("got {} inputs for {} non-zero weights", values.len(), kept.len())));
+        }
+        let mut acc: Vec<f64> = Vec::new();
+        for (v, w) in values.iter().zip(kept) {
+            let v = &v.as_any().downcast_ref::<Numbers>().ok_or_else(|| NodeError::new("not numbers"))?.0;
+            acc.resize(v.len(), 0.0);
+            acc.iter_mut().zip(v).for_each(|(a, b)| *a += w * b);
+        }
+        ctx.output("out", Numbers(acc));
+        Ok(())
+    }
+}
+
 fn registry() -> Registry {
     let mut r = Registry::new();
-    r.register::<Read>()
+    r.register::<Blend>()
+        .register::<Read>()
         .register::<Scale>()
         .register::<Round>()
         .register::<Sum>()
@@ -281,6 +319,37 @@ fn editing_one_input_file_reruns_only_its_dependents_and_a_second_run_is_fully_c
     assert_eq!(r.with_status(Status::Cached), ["rb", "sb"]);
     assert_eq!(std::fs::read_to_string(f.path("out/sum.txt")).unwrap(), "8\n15\n24\n");
     assert_eq!(engine.run(&g, &f.opts()).unwrap().with_status(Status::Cached).len(), 7);
+}
+
+#[test]
+fn inputs_a_node_declares_unused_are_never_computed_and_a_wrong_count_is_a_recipe_error() {
+    let f = Fixture::new();
+    let engine = f.engine();
+    let text = |weights: &str| {
+        format!(
+            r#"Recipe(version: 2, nodes: {{
+                "ra": Read(path: "a.txt"), "rb": Read(path: "b.txt"),
+                "sa": Scale(input: "ra", factor: 2.0), "sb": Scale(input: "rb", factor: 3.0),
+                "blend": Blend(inputs: ["sa", "sb"], weights: {weights}),
+                "stats": Stats(input: "blend"),
+            }}, outputs: ["stats"])"#
+        )
+    };
+    let g = f.load(&engine, "r.ron", &text("[0.5, 0.0]"));
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert_eq!(r.with_status(Status::Ran), ["ra", "sa", "blend", "stats"]);
+    assert_eq!(r.with_status(Status::LeftOut), ["rb", "sb"]);
+    // 0.5 * 2 * (1, 2, 3) has mean 2.
+    assert_eq!(r.node("stats").unwrap().metrics.as_ref().unwrap()["mean"], 2.0);
+    // Both weights non-zero: everything runs; 0.5 * (2, 4, 6) + 1 * (30, 60, 90) has mean 62.
+    let g = f.load(&engine, "r.ron", &text("[0.5, 1.0]"));
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert_eq!(r.with_status(Status::Ran), ["rb", "sb", "blend", "stats"]);
+    assert_eq!(r.node("stats").unwrap().metrics.as_ref().unwrap()["mean"], 62.0);
+    f.write("bad.ron", &text("[1.0]"));
+    let errs = engine.load(&f.path("bad.ron")).unwrap_err();
+    let src = text("[1.0]");
+    assert_error(&errs, Some("blend"), pos(&src, "[\"sa\"", 0), "input `inputs`: 2 references for 1 weights");
 }
 
 #[test]
