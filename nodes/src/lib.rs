@@ -13,6 +13,7 @@ pub mod factorize;
 pub mod formats;
 pub mod height;
 pub mod image;
+pub mod interpolate;
 pub mod linalg;
 pub mod render;
 pub mod rng;
