@@ -330,3 +330,111 @@ fn interpolation_analogy_sweep() {
         );
     }
 }
+
+// ---- material database ----
+
+/// Materials of different sizes whose texels each come from one of two
+/// reflectance classes `mean_k + a u_k` (rank one plus mean per class).
+fn two_class_materials() -> Vec<Btf> {
+    let mut rng = crate::rng::Rng::new(7);
+    let (views, lights) = (Sampling::rings(1, 40.0), Sampling::rings(1, 40.0));
+    let dim = 2 * views.len() * lights.len();
+    let class: Vec<(Vec<f32>, Vec<f32>)> = (0..2)
+        .map(|k| {
+            let mean = (0..dim).map(|_| 2.0 * k as f32 + rng.f64() as f32).collect();
+            let dir = (0..dim).map(|_| rng.normal() as f32 * 0.1).collect();
+            (mean, dir)
+        })
+        .collect();
+    [(6, 5), (4, 4), (5, 3)]
+        .iter()
+        .enumerate()
+        .map(|(m, &(w, h))| {
+            let mut b = Btf::zeros(w, h, 2, views.clone(), lights.clone(), BUDGET).unwrap();
+            let am = b.angular();
+            for j in 0..w * h {
+                let (mean, dir) = &class[(j * 7 + m) % 3 % 2];
+                let a = rng.normal() as f32;
+                for c in 0..2 {
+                    let r = b.reflectance_mut(c, j);
+                    for t in 0..am {
+                        r[t] = mean[c * am + t] + a * dir[c * am + t];
+                    }
+                }
+            }
+            b
+        })
+        .collect()
+}
+
+#[test]
+fn a_database_shares_cluster_bases_across_materials_and_reconstructs_exact_classes() {
+    let mats = two_class_materials();
+    let refs: Vec<&dyn Reflectance> = mats.iter().map(|b| b as &dyn Reflectance).collect();
+    let p = DbParams { eigen: 10, clusters: 2, rank: 1, iterations: 10, seed: 3 };
+    let (db, rep) = MaterialDb::build_with_report(&refs, &p).unwrap();
+    let (dim, texels) = (2 * 49, 30 + 16 + 15);
+    assert_eq!((db.materials(), db.clusters(), db.texels()), (3, 2, texels));
+    // Two clusters of mean + 1 component, shared; alone every material needs its own two.
+    let bases = 2 * 2 * dim * 4;
+    assert_eq!(rep.shared_bytes, (bases + texels * 8) as u64);
+    assert_eq!(rep.separate_bytes, (3 * bases + texels * 8) as u64);
+    assert!(rep.ratio() < 0.5, "{rep:?}");
+    let peak = mats.iter().flat_map(|b| b.data()).fold(0f32, |a, b| a.max(b.abs())) as f64;
+    let tol = 1e-6 * peak;
+    assert!(rep.shared_rmse <= tol && rep.separate_rmse <= tol, "{rep:?}");
+    println!("two classes: {rep:?}");
+    // Decoded materials through the blend, at their own sizes.
+    let m1 = db.material(1).unwrap();
+    let one = blend_naive(&[(&m1, 1.0)], BUDGET).unwrap();
+    assert!(btf_rmse(&one, &mats[1]) <= tol);
+    assert_eq!(db.material(3).err(), Some(InterpolateError::NoMaterial { index: 3, count: 3 }));
+    // The cache encoding round-trips.
+    let mut bytes = Vec::new();
+    meso_engine::Data::encode(&db, &mut bytes);
+    let back = MaterialDb::decode_value(&bytes).unwrap();
+    assert_eq!(back.as_any().downcast_ref::<MaterialDb>(), Some(&db));
+    assert!(MaterialDb::decode_value(&bytes[..bytes.len() - 4]).is_err());
+}
+
+#[test]
+fn one_cluster_of_rank_r_has_the_eckart_young_error() {
+    let mats: Vec<Btf> = [(5, 4), (3, 6)].iter().map(|&(w, h)| ramp(w, h, Sampling::rings(1, 40.0), 1.0)).collect();
+    let refs: Vec<&dyn Reflectance> = mats.iter().map(|b| b as &dyn Reflectance).collect();
+    let p = DbParams { eigen: 40, clusters: 1, rank: 3, iterations: 5, seed: 0 };
+    let (_, rep) = MaterialDb::build_with_report(&refs, &p).unwrap();
+    // All rows of both materials, mean-centred: the error is the discarded singular values.
+    let dim = 2 * 7 * 7;
+    let mut rows = Vec::new();
+    for b in &mats {
+        let mut r = vec![0f32; dim];
+        for j in 0..b.texels() {
+            Reflectance::texel(b, j, &mut r);
+            rows.extend_from_slice(&r);
+        }
+    }
+    let n = rows.len() / dim;
+    let mut a = crate::linalg::RowMat::from_data(n, dim, rows);
+    for c in 0..dim {
+        let mean = (0..n).map(|i| a.row(i)[c] as f64).sum::<f64>() / n as f64;
+        (0..n).for_each(|i| a.row_mut(i)[c] -= mean as f32);
+    }
+    let s = crate::linalg::singular_values(&a).unwrap();
+    let want = (s[3..].iter().map(|x| x * x).sum::<f64>() / (n * dim) as f64).sqrt();
+    println!("rank 3, one cluster: rmse {} vs Eckart-Young {want}", rep.shared_rmse);
+    assert!((rep.shared_rmse - want).abs() <= 1e-4 * want + 1e-6, "{} vs {want}", rep.shared_rmse);
+}
+
+#[test]
+fn a_database_refuses_mixed_samplings_nan_and_bad_parameters() {
+    let a = ramp(3, 3, Sampling::rings(1, 40.0), 1.0);
+    let b = ramp(3, 3, Sampling::rings(2, 40.0), 1.0);
+    let p = DbParams { eigen: 4, clusters: 2, rank: 2, iterations: 3, seed: 0 };
+    let e = MaterialDb::build(&[&a, &b], &p).unwrap_err();
+    assert!(matches!(e, InterpolateError::Mismatch { index: 1, what: "view sampling", .. }), "{e}");
+    let mut nan = a.clone();
+    nan.data_mut()[3] = f32::NAN;
+    assert!(MaterialDb::build(&[&nan], &p).unwrap_err().to_string().contains("non-finite"));
+    let e = MaterialDb::build(&[&a], &DbParams { clusters: 0, ..p.clone() }).unwrap_err();
+    assert!(matches!(e, InterpolateError::Param { name: "clusters", .. }));
+}
