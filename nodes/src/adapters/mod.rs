@@ -9,6 +9,7 @@ pub mod crack;
 pub mod factorize;
 pub mod features;
 pub mod image;
+pub mod interpolate;
 pub mod io;
 pub mod render;
 pub mod synth;
@@ -25,6 +26,7 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register_decoder("Dfmf", crate::formats::Dfmf::decode_value);
     reg.register_decoder("CrackPattern", crate::crack::CrackPattern::decode_value);
     reg.register_decoder("CoordMap", crate::analogy::CoordMap::decode_value);
+    reg.register_decoder("MaterialDb", crate::interpolate::MaterialDb::decode_value);
     reg.register::<image::LoadImage>();
     reg.register::<image::SaveImage>();
     reg.register::<synth::Synth>();
@@ -45,4 +47,6 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register::<analogy::Analogy>();
     reg.register::<analogy::ApplyMap>();
     reg.register::<analogy::ApplyMapImage>();
+    reg.register::<interpolate::Interpolate>();
+    reg.register::<interpolate::MaterialDbNode>();
 }
