@@ -438,3 +438,42 @@ fn a_database_refuses_mixed_samplings_nan_and_bad_parameters() {
     let e = MaterialDb::build(&[&a], &DbParams { clusters: 0, ..p.clone() }).unwrap_err();
     assert!(matches!(e, InterpolateError::Param { name: "clusters", .. }));
 }
+
+// ---- the node in a recipe ----
+
+const RECIPE: &str = r#"Recipe(version: 2, nodes: {
+    "a": Synth(width: 6, height: 5, brdf: Lambertian(albedo: (0.6, 0.4, 0.2)),
+               views: Rings(rings: 1, max_theta_deg: 40.0), lights: Rings(rings: 1, max_theta_deg: 40.0)),
+    "b": Synth(width: 6, height: 5, brdf: Lambertian(albedo: (0.1, 0.5, 0.3)),
+               views: Rings(rings: 1, max_theta_deg: 40.0), lights: Rings(rings: 1, max_theta_deg: 40.0)),
+    "mix": Interpolate(btfs: ["a", "b"], weights: WEIGHTS, mode: Naive),
+}, outputs: ["mix"])"#;
+
+fn run_recipe(weights: &str) -> Result<meso_engine::RunReport, String> {
+    let mut reg = meso_engine::Registry::new();
+    crate::register(&mut reg);
+    let engine = meso_engine::Engine::new(reg);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("r.ron");
+    std::fs::write(&path, RECIPE.replace("WEIGHTS", weights)).unwrap();
+    let g = engine.load(&path).map_err(|e| e.to_string())?;
+    Ok(engine.run(&g, &meso_engine::RunOptions::new(dir.path())).unwrap())
+}
+
+#[test]
+fn a_material_below_the_threshold_is_never_computed_and_bad_weights_fail_at_load_time() {
+    use meso_engine::Status;
+    let r = run_recipe("Weights([1.0, 0.001])").unwrap();
+    assert_eq!(r.with_status(Status::Ran), ["a", "mix"]);
+    assert_eq!(r.with_status(Status::LeftOut), ["b"]);
+    let m = r.node("mix").unwrap().metrics.clone().unwrap();
+    assert_eq!((m["skipped"], m["contributing"], m["weight_0"]), (1.0, 1.0, 1.0));
+    let r = run_recipe("Weights([0.5, 0.5])").unwrap();
+    assert_eq!(r.with_status(Status::Ran), ["a", "b", "mix"]);
+    let e = run_recipe("Weights([1.0])").unwrap_err();
+    assert!(e.contains("input `btfs`: 2 references for 1 weights"), "{e}");
+    let e = run_recipe("Weights([1.0, -1.0])").unwrap_err();
+    assert!(e.contains("negative weights extrapolate"), "{e}");
+    let e = run_recipe("Weights([0.0, 0.0])").unwrap_err();
+    assert!(e.contains("every weight is zero"), "{e}");
+}
