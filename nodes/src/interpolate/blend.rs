@@ -54,18 +54,14 @@ fn blend_rows(
     let row = c * m;
     let mut rows = vec![0f32; n * row];
     rows.par_chunks_mut(CHUNK * row).enumerate().for_each(|(k, part)| {
-        let mut acc = vec![0f64; row];
-        let mut buf = vec![0f32; row];
-        for (t, dst) in part.chunks_mut(row).enumerate() {
-            let j = k * CHUNK + t;
-            acc.iter_mut().for_each(|a| *a = 0.0);
-            for &(mat, map, wt) in inputs {
-                let s = map.map_or(j, |mp| mp.source_index(j));
-                mat.texel(s, &mut buf);
-                acc.iter_mut().zip(&buf).for_each(|(a, b)| *a += wt * *b as f64);
-            }
-            dst.iter_mut().zip(&acc).for_each(|(d, a)| *d = *a as f32);
+        let (j0, len) = (k * CHUNK, part.len() / row);
+        let mut acc = vec![0f64; len * row];
+        let mut src = vec![0usize; len];
+        for &(mat, map, wt) in inputs {
+            src.iter_mut().enumerate().for_each(|(t, s)| *s = map.map_or(j0 + t, |mp| mp.source_index(j0 + t)));
+            mat.accumulate(&src, wt, &mut acc);
         }
+        part.iter_mut().zip(&acc).for_each(|(d, a)| *d = *a as f32);
     });
     for ch in 0..c {
         let dst = out.channel_mut(ch);

@@ -477,3 +477,27 @@ fn a_material_below_the_threshold_is_never_computed_and_bad_weights_fail_at_load
     let e = run_recipe("Weights([0.0, 0.0])").unwrap_err();
     assert!(e.contains("every weight is zero"), "{e}");
 }
+
+#[test]
+fn the_factorized_fast_path_decodes_like_texel_by_texel() {
+    let b = leather(&crack(5, 10), brdfs()[1].clone());
+    let src: Vec<usize> = (0..300).map(|t| (t * 37) % b.texels()).collect();
+    let row = 3 * sampling().len() * sampling().len();
+    for (method, pca) in
+        [(Method::Global { rank: Rank::Fixed(6) }, true), (Method::Global { rank: Rank::Fixed(4) }, false)]
+    {
+        let fp = FactorizeParams { method, solver: Default::default(), seed: 2 };
+        let f = if pca {
+            let d = crate::decorrelate::decorrelate(&b, crate::decorrelate::ColourModel::Pca).unwrap();
+            crate::factorize::factorize(&d, &fp).unwrap()
+        } else {
+            factorize_btf(&b, &crate::decorrelate::ColourTransform::identity(3), &fp).unwrap()
+        };
+        let (mut fast, mut slow) = (vec![0.5f64; src.len() * row], vec![0.5f64; src.len() * row]);
+        f.accumulate(&src, 0.7, &mut fast);
+        accumulate_by_texel(&f, &src, 0.7, &mut slow);
+        let peak = slow.iter().fold(0f64, |a, b| a.max(b.abs()));
+        let worst = fast.iter().zip(&slow).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst <= 1e-5 * peak, "pca {pca}: {worst} vs peak {peak}");
+    }
+}
