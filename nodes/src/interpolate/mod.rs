@@ -17,7 +17,16 @@
 //!
 //! Rendering is linear in the BRDF, so for BTFs synthesized with BRDFs f_i
 //! the ideal result on the common height field H is `Synth(H, sum w_i f_i)`;
-//! the tests hold the aligned blend to that truth.
+//! the tests hold the aligned blend to that truth. On three 64x64 synthetic
+//! leathers (crack patterns 2 texels wide, 7x7 directions) the aligned blend
+//! has 0.29 of the naive blend's RMSE, and its preview render keeps the
+//! truth's gradient energy within 6 % (naive: 42 % below). Cracks much
+//! finer than the analogy can place to the texel are averaged away by any
+//! blend of several maps (see the ignored sweep in the tests).
+//!
+//! Inputs of different spatial sizes are fine in the aligned mode (each map
+//! reads its own input); the naive mode refuses them, and both refuse
+//! different channel counts or angular samplings rather than resample them.
 
 mod blend;
 mod db;
