@@ -13,6 +13,7 @@ pub mod data;
 pub mod expect;
 pub mod fsutil;
 pub mod node;
+mod prune;
 pub mod recipe;
 pub mod registry;
 pub mod run;
