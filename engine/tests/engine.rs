@@ -232,10 +232,32 @@ impl Node for Blend {
     }
 }
 
+/// Writes `name: sum` per bound input; sees the names through a `named` port.
+struct Names;
+impl Node for Names {
+    const KIND: &'static str = "Names";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "writes the sum of every input under its node name";
+    const INPUTS: &'static [Port] = &[Port::new("inputs", NUMBERS, "").many().named()];
+    const OUTPUTS: &'static [Port] = &[Port::new("metrics", &["Metrics"], "")];
+    type Params = WriteParams;
+    fn run(p: &WriteParams, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let mut text = String::new();
+        for (name, v) in ctx.input_names("inputs").iter().zip(ctx.values("inputs")) {
+            let v = &v.as_any().downcast_ref::<Numbers>().ok_or_else(|| NodeError::new("not numbers"))?.0;
+            text.push_str(&format!("{name}: {}\n", v.iter().sum::<f64>()));
+        }
+        ctx.write_file(&p.path, text.as_bytes())?;
+        ctx.output("metrics", Metrics::new());
+        Ok(())
+    }
+}
+
 fn registry() -> Registry {
     let mut r = Registry::new();
     r.register::<Blend>()
         .register::<Read>()
+        .register::<Names>()
         .register::<Scale>()
         .register::<Round>()
         .register::<Sum>()
@@ -319,37 +341,6 @@ fn editing_one_input_file_reruns_only_its_dependents_and_a_second_run_is_fully_c
     assert_eq!(r.with_status(Status::Cached), ["rb", "sb"]);
     assert_eq!(std::fs::read_to_string(f.path("out/sum.txt")).unwrap(), "8\n15\n24\n");
     assert_eq!(engine.run(&g, &f.opts()).unwrap().with_status(Status::Cached).len(), 7);
-}
-
-#[test]
-fn inputs_a_node_declares_unused_are_never_computed_and_a_wrong_count_is_a_recipe_error() {
-    let f = Fixture::new();
-    let engine = f.engine();
-    let text = |weights: &str| {
-        format!(
-            r#"Recipe(version: 2, nodes: {{
-                "ra": Read(path: "a.txt"), "rb": Read(path: "b.txt"),
-                "sa": Scale(input: "ra", factor: 2.0), "sb": Scale(input: "rb", factor: 3.0),
-                "blend": Blend(inputs: ["sa", "sb"], weights: {weights}),
-                "stats": Stats(input: "blend"),
-            }}, outputs: ["stats"])"#
-        )
-    };
-    let g = f.load(&engine, "r.ron", &text("[0.5, 0.0]"));
-    let r = engine.run(&g, &f.opts()).unwrap();
-    assert_eq!(r.with_status(Status::Ran), ["ra", "sa", "blend", "stats"]);
-    assert_eq!(r.with_status(Status::LeftOut), ["rb", "sb"]);
-    // 0.5 * 2 * (1, 2, 3) has mean 2.
-    assert_eq!(r.node("stats").unwrap().metrics.as_ref().unwrap()["mean"], 2.0);
-    // Both weights non-zero: everything runs; 0.5 * (2, 4, 6) + 1 * (30, 60, 90) has mean 62.
-    let g = f.load(&engine, "r.ron", &text("[0.5, 1.0]"));
-    let r = engine.run(&g, &f.opts()).unwrap();
-    assert_eq!(r.with_status(Status::Ran), ["rb", "sb", "blend", "stats"]);
-    assert_eq!(r.node("stats").unwrap().metrics.as_ref().unwrap()["mean"], 62.0);
-    f.write("bad.ron", &text("[1.0]"));
-    let errs = engine.load(&f.path("bad.ron")).unwrap_err();
-    let src = text("[1.0]");
-    assert_error(&errs, Some("blend"), pos(&src, "[\"sa\"", 0), "input `inputs`: 2 references for 1 weights");
 }
 
 #[test]
@@ -786,4 +777,167 @@ fn a_cache_that_cannot_be_written_is_reported_and_the_run_still_succeeds() {
     assert!(err.to_string().contains(".meso-cache"), "{err}");
     let err = Engine::new(registry()).with_disk_cache(&f.path("a.txt").join("cache"), 1).err().unwrap();
     assert!(err.to_string().contains("a.txt"), "{err}");
+}
+
+fn sweep_recipe(factors: &str) -> String {
+    format!(
+        r#"Recipe(
+    version: 2,
+    nodes: {{
+        "ra": Read(path: "a.txt"),
+        "s": Sweep(
+            grid: {{ "factor": [{factors}], "offset": [0, 100] }},
+            nodes: {{
+                "scale": Scale(input: "ra", factor: "$factor", offset: "$offset"),
+                "stats": Stats(input: "scale"),
+                "write": WriteText(input: "scale.out", path: "scaled-${{factor}}-${{offset}}.txt"),
+            }},
+        ),
+        "sum": Sum(inputs: ["s/scale.out"]),
+        "names": Names(inputs: "s/scale", path: "names.txt"),
+    }},
+    outputs: ["sum", "names", "s/stats", "s/write"],
+)"#
+    )
+}
+
+fn ran_instances(r: &RunReport) -> Vec<&str> {
+    r.with_status(Status::Ran).into_iter().filter(|n| n.starts_with("s/")).collect()
+}
+
+#[test]
+fn a_sweep_instantiates_its_subgraph_per_point_and_extending_it_runs_only_the_new_points() {
+    let f = Fixture::new();
+    let engine = f.engine();
+    let g = f.load(&engine, "sweep.ron", &sweep_recipe("1, 2"));
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert!(!r.failed(), "{r:?}");
+    // 2 factors x 2 offsets x 3 template nodes, first grid key slowest.
+    assert_eq!(ran_instances(&r).len(), 12, "{:?}", ran_instances(&r));
+    let names = std::fs::read_to_string(f.path("out/names.txt")).unwrap();
+    assert_eq!(
+        names,
+        "s/scale[factor=1,offset=0]: 6\ns/scale[factor=1,offset=100]: 306\n\
+         s/scale[factor=2,offset=0]: 12\ns/scale[factor=2,offset=100]: 312\n"
+    );
+    assert_eq!(std::fs::read_to_string(f.path("out/scaled-2-100.txt")).unwrap(), "102\n104\n106\n");
+    let sum_key = r.node("sum").unwrap().key.clone();
+
+    // One more factor: exactly its 2 points x 3 nodes run; every old instance is cached.
+    let engine = f.engine();
+    let g = f.load(&engine, "sweep.ron", &sweep_recipe("1, 2, 3"));
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert!(!r.failed(), "{r:?}");
+    let mut ran = ran_instances(&r);
+    ran.sort();
+    assert_eq!(
+        ran,
+        [
+            "s/scale[factor=3,offset=0]",
+            "s/scale[factor=3,offset=100]",
+            "s/stats[factor=3,offset=0]",
+            "s/stats[factor=3,offset=100]",
+            "s/write[factor=3,offset=0]",
+            "s/write[factor=3,offset=100]",
+        ]
+    );
+    let cached: Vec<&str> = r.with_status(Status::Cached).into_iter().filter(|n| n.starts_with("s/")).collect();
+    assert_eq!(cached.len(), 12);
+    assert_eq!(r.status("sum"), Some(Status::Ran));
+    assert_ne!(r.node("sum").unwrap().key, sum_key);
+    assert_eq!(std::fs::read_to_string(f.path("out/scaled-3-0.txt")).unwrap(), "3\n6\n9\n");
+
+    // A point list is the same instances as the grid.
+    let engine = f.engine();
+    let text = sweep_recipe("1").replace(
+        r#"grid: { "factor": [1], "offset": [0, 100] }"#,
+        r#"points: [{ "factor": 1, "offset": 0 }, { "factor": 1, "offset": 100 }]"#,
+    );
+    let g = f.load(&engine, "points.ron", &text);
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert!(ran_instances(&r).is_empty(), "all points were computed before: {:?}", ran_instances(&r));
+}
+
+#[test]
+fn renaming_a_node_bound_to_a_named_port_reruns_its_reader() {
+    let f = Fixture::new();
+    let engine = f.engine();
+    let text = r#"Recipe(version: 2, nodes: {
+        "ra": Read(path: "a.txt"),
+        "first": Scale(input: "ra", factor: 1),
+        "names": Names(inputs: ["first"], path: "n.txt"),
+        "sum": Sum(inputs: ["first"]),
+    }, outputs: ["names", "sum"])"#;
+    let g = f.load(&engine, "n.ron", text);
+    engine.run(&g, &f.opts()).unwrap();
+    let g = f.load(&engine, "n.ron", &text.replace("first", "second"));
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert_eq!(r.status("second"), Some(Status::Cached));
+    assert_eq!(r.status("sum"), Some(Status::Cached), "an unnamed port does not see the rename");
+    assert_eq!(r.status("names"), Some(Status::Ran));
+    assert_eq!(std::fs::read_to_string(f.path("out/n.txt")).unwrap(), "second: 6\n");
+}
+
+#[test]
+fn sweep_mistakes_are_reported_with_node_and_position() {
+    let f = Fixture::new();
+    let engine = f.engine();
+    let cases: &[(&str, &str, &str)] = &[
+        (r#""scale": Scale(input: "ra", factor: "$factr")"#, "\"$factr\"", "unknown sweep variable `$factr`"),
+        (r#""scale": Scale(input: "ra", factor: "$factor", bogus: 1)"#, "bogus", "unknown field `bogus`"),
+    ];
+    for (template, at, msg) in cases {
+        let text = format!(
+            r#"Recipe(version: 2, nodes: {{
+        "ra": Read(path: "a.txt"),
+        "s": Sweep(grid: {{ "factor": [1, 2] }}, nodes: {{ {template} }}),
+    }}, outputs: ["s"])"#
+        );
+        f.write("bad.ron", &text);
+        let errs = engine.load(&f.path("bad.ron")).unwrap_err();
+        assert_error(&errs, Some("s/scale[factor=1]"), pos(&text, at, 0), msg);
+    }
+    let whole = r#"Recipe(version: 2, nodes: {
+        "ra": Read(path: "a.txt"),
+        "s": Sweep(grid: { "factor": [1, 2] }, nodes: { "scale": Scale(input: "ra", factor: "$factor") }),
+        "stats": Stats(input: "s/scale"),
+        "e": Sweep(grid: { "factor": [] }, nodes: { "x": Scale(input: "ra", factor: 1) }),
+        "n": Sweep(grid: { "factor": [1] }, nodes: { "x": Sweep(grid: {}, nodes: {}) }),
+    }, outputs: ["stats"])"#;
+    f.write("bad.ron", whole);
+    let errs = engine.load(&f.path("bad.ron")).unwrap_err();
+    assert_error(&errs, Some("stats"), pos(whole, "\"s/scale\"", 0), "stands for 2 sweep instances");
+    assert_error(&errs, Some("e"), pos(whole, "[]", 0), "has no values");
+    assert_error(&errs, Some("n"), pos(whole, "Sweep(grid: {}", 0), "do not nest");
+}
+
+#[test]
+fn inputs_a_node_declares_unused_are_never_computed_and_a_wrong_count_is_a_recipe_error() {
+    let f = Fixture::new();
+    let engine = f.engine();
+    let text = |weights: &str| {
+        format!(
+            r#"Recipe(version: 2, nodes: {{
+                "ra": Read(path: "a.txt"), "rb": Read(path: "b.txt"),
+                "sa": Scale(input: "ra", factor: 2.0), "sb": Scale(input: "rb", factor: 3.0),
+                "blend": Blend(inputs: ["sa", "sb"], weights: {weights}),
+                "stats": Stats(input: "blend"),
+            }}, outputs: ["stats"])"#
+        )
+    };
+    let g = f.load(&engine, "r.ron", &text("[0.5, 0.0]"));
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert_eq!(r.with_status(Status::Ran), ["ra", "sa", "blend", "stats"]);
+    assert_eq!(r.with_status(Status::LeftOut), ["rb", "sb"]);
+    // 0.5 * 2 * (1, 2, 3) has mean 2.
+    assert_eq!(r.node("stats").unwrap().metrics.as_ref().unwrap()["mean"], 2.0);
+    // Both weights non-zero: everything runs; 0.5 * (2, 4, 6) + 1 * (30, 60, 90) has mean 62.
+    let g = f.load(&engine, "r.ron", &text("[0.5, 1.0]"));
+    let r = engine.run(&g, &f.opts()).unwrap();
+    assert_eq!(r.with_status(Status::Ran), ["rb", "sb", "blend", "stats"]);
+    assert_eq!(r.node("stats").unwrap().metrics.as_ref().unwrap()["mean"], 62.0);
+    f.write("bad.ron", &text("[1.0]"));
+    let errs = engine.load(&f.path("bad.ron")).unwrap_err();
+    let src = text("[1.0]");
+    assert_error(&errs, Some("blend"), pos(&src, "[\"sa\"", 0), "input `inputs`: 2 references for 1 weights");
 }
