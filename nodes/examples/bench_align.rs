@@ -6,7 +6,7 @@
 
 use meso_nodes::align::correlate::{GridWorkspace, PreparedFactors, ShFactors, So3Grid};
 use meso_nodes::align::factor::TexelProjector;
-use meso_nodes::align::{align_to_reference, AlignParams};
+use meso_nodes::align::{align_to_reference, AlignParams, PreparedReference};
 use meso_nodes::rng::Rng;
 use meso_nodes::sh::wigner::{euler_zyz, mat_vec, real_wigner, transpose};
 use meso_nodes::sh::{eval_basis, sh_len, Projector, Quadrature};
@@ -120,14 +120,15 @@ fn main() {
         })
         .collect();
     let members: Vec<usize> = (0..count).collect();
+    let prep = PreparedReference::new(&reference);
     pool.install(|| {
         let t = Instant::now();
-        let res = align_to_reference(&grid, &funcs, &members, &reference, &p);
+        let res = align_to_reference(&grid, &funcs, None, &members, &prep, &p);
         let s = t.elapsed().as_secs_f64();
         println!("  grid + refinement: {count} functions in {s:.3} s = {:.0} per second", count as f64 / s);
         let t = Instant::now();
         let _ =
-            align_to_reference(&grid, &funcs, &members, &reference, &AlignParams { refine_iterations: 0, ..p.clone() });
+            align_to_reference(&grid, &funcs, None, &members, &prep, &AlignParams { refine_iterations: 0, ..p.clone() });
         let s2 = t.elapsed().as_secs_f64();
         println!("  grid only:         {count} functions in {s2:.3} s = {:.0} per second", count as f64 / s2);
         let worst = res.iter().map(|r| r.1).fold(f64::INFINITY, f64::min);

@@ -239,20 +239,26 @@ impl So3Grid {
         euler_zyz(a, b, g)
     }
 
-    /// Adds `scale * S_{m'm}(beta_bi)` of the pair `(a, b)` into the
-    /// `N x N` spectrum `out`, stored at `(m' mod N, m mod N)`.
-    fn add_spectrum(&self, bi: usize, a: &ByM, b: &ByM, scale: Complex64, out: &mut [Complex64]) {
+    /// Writes `S_{m'm}(beta_bi)` of the pair `(a, b)` into the `N x N`
+    /// spectrum `out`, stored at `(m' mod N, m mod N)`. For real functions
+    /// `c_{l,-m} = (-1)^m conj(c_{lm})` and `d^l_{-m',-m} = (-1)^{m'-m} d^l_{m'm}`,
+    /// so `S_{-m',-m} = conj(S_{m'm})`: only half the sums are computed.
+    fn spectrum(&self, bi: usize, a: &ByM, b: &ByM, out: &mut [Complex64]) {
         let n = self.n;
         let li = self.l_max as i64;
         let tab = &self.dtab[bi * self.per_beta..(bi + 1) * self.per_beta];
         let mut r = 0;
         for mp in -li..=li {
             let row = mp.rem_euclid(n as i64) as usize;
+            let nrow = (-mp).rem_euclid(n as i64) as usize;
             let bs = b.start[(mp + li) as usize];
             let amp = mp.unsigned_abs() as usize;
             for m in -li..=li {
                 let (off, l0) = self.runs[r];
                 r += 1;
+                if mp < 0 || (mp == 0 && m < 0) {
+                    continue;
+                }
                 let am = m.unsigned_abs() as usize;
                 let as_ = a.start[(m + li) as usize];
                 let cnt = self.l_max + 1 - l0;
@@ -260,13 +266,13 @@ impl So3Grid {
                 let av = &a.data[as_ + (l0 - am)..as_ + (l0 - am) + cnt];
                 let bv = &b.data[bs + (l0 - amp)..bs + (l0 - amp) + cnt];
                 let (mut re, mut im) = (0.0, 0.0);
-                for t in 0..cnt {
+                for ((d, x), y) in dv.iter().zip(bv).zip(av) {
                     // conj(b) * a * d
-                    let (x, y) = (bv[t], av[t]);
-                    re += dv[t] * (x.re * y.re + x.im * y.im);
-                    im += dv[t] * (x.re * y.im - x.im * y.re);
+                    re += d * (x.re * y.re + x.im * y.im);
+                    im += d * (x.re * y.im - x.im * y.re);
                 }
-                out[row * n + m.rem_euclid(n as i64) as usize] += scale * Complex64::new(re, im);
+                out[row * n + m.rem_euclid(n as i64) as usize] = Complex64::new(re, im);
+                out[nrow * n + (-m).rem_euclid(n as i64) as usize] = Complex64::new(re, -im);
             }
         }
     }
@@ -295,8 +301,7 @@ impl So3Grid {
         let mut buf = vec![Complex64::new(0.0, 0.0); n * n];
         let mut tmp = buf.clone();
         for bi in 0..n {
-            buf.iter_mut().for_each(|x| *x = Complex64::new(0.0, 0.0));
-            self.add_spectrum(bi, &ca, &cb, Complex64::new(1.0, 0.0), &mut buf);
+            self.spectrum(bi, &ca, &cb, &mut buf);
             self.fft2(&mut buf, &mut tmp);
             for (o, v) in out[bi * n * n..(bi + 1) * n * n].iter_mut().zip(&buf) {
                 *o = v.re;
@@ -309,18 +314,21 @@ impl So3Grid {
         let n = self.n;
         let nn = n * n;
         let pairs = a.view.len() * b.view.len();
-        ws.buf.resize(pairs * nn, Complex64::new(0.0, 0.0));
-        ws.tmp.resize(pairs * nn, Complex64::new(0.0, 0.0));
-        let i1 = Complex64::new(0.0, 1.0);
-        let one = Complex64::new(1.0, 0.0);
+        let zero = Complex64::new(0.0, 0.0);
+        ws.buf.resize(pairs * nn, zero);
+        ws.tmp.resize(pairs * nn, zero);
+        ws.sv.resize(nn, zero);
+        ws.sl.resize(nn, zero);
         for bi in 0..n {
-            ws.buf.iter_mut().for_each(|x| *x = Complex64::new(0.0, 0.0));
             let mut p = 0;
             for i in 0..a.view.len() {
                 for j in 0..b.view.len() {
-                    let blk = &mut ws.buf[p * nn..(p + 1) * nn];
-                    self.add_spectrum(bi, &a.view[i], &b.view[j], one, blk);
-                    self.add_spectrum(bi, &a.light[i], &b.light[j], i1, blk);
+                    self.spectrum(bi, &a.view[i], &b.view[j], &mut ws.sv);
+                    self.spectrum(bi, &a.light[i], &b.light[j], &mut ws.sl);
+                    // View spectrum in the real part of the output, light in the imaginary.
+                    for ((o, v), l) in ws.buf[p * nn..(p + 1) * nn].iter_mut().zip(&ws.sv).zip(&ws.sl) {
+                        *o = Complex64::new(v.re - l.im, v.im + l.re);
+                    }
                     p += 1;
                 }
             }
@@ -376,6 +384,8 @@ impl PreparedFactors {
 pub struct GridWorkspace {
     buf: Vec<Complex64>,
     tmp: Vec<Complex64>,
+    sv: Vec<Complex64>,
+    sl: Vec<Complex64>,
 }
 
 /// Index of the grid maximum. Ties (values within `1e-9` of the range of
@@ -405,6 +415,53 @@ pub fn argmax_grid(grid: &So3Grid, values: &[f64]) -> usize {
         }
     }
     pick.0
+}
+
+/// Up to `count` grid maxima that are not neighbours of one another (in the
+/// grid's `beta` / `gamma` / `alpha` steps, azimuths periodic), best first,
+/// ties broken as in [`argmax_grid`] for the first and by index after. A
+/// grid this coarse (21 degrees in the azimuths at `L = 8`) can rank a
+/// secondary peak above the cell of the true one; refining a few
+/// candidates and keeping the best refined one avoids that.
+pub fn grid_candidates(grid: &So3Grid, values: &[f64], count: usize) -> Vec<usize> {
+    let first = argmax_grid(grid, values);
+    let mut out = vec![first];
+    if count <= 1 {
+        return out;
+    }
+    let pool = (32 * count).min(values.len());
+    let mut idx: Vec<usize> = (0..values.len()).filter(|&i| values[i].is_finite()).collect();
+    let key = |i: &usize| (std::cmp::Reverse(OrdF64(values[*i])), *i);
+    if idx.len() > pool {
+        idx.select_nth_unstable_by_key(pool - 1, key);
+        idx.truncate(pool);
+    }
+    idx.sort_unstable_by_key(key);
+    let n = grid.n as i64;
+    let near = |a: usize, b: usize| {
+        let (ab, ag, aa) = ((a / (grid.n * grid.n)) as i64, ((a / grid.n) % grid.n) as i64, (a % grid.n) as i64);
+        let (bb, bg, ba) = ((b / (grid.n * grid.n)) as i64, ((b / grid.n) % grid.n) as i64, (b % grid.n) as i64);
+        let per = |d: i64| d.rem_euclid(n).min((-d).rem_euclid(n));
+        (ab - bb).abs() <= 1 && per(ag - bg) <= 1 && per(aa - ba) <= 1
+    };
+    for i in idx {
+        if out.len() >= count {
+            break;
+        }
+        if out.iter().all(|&o| !near(o, i)) {
+            out.push(i);
+        }
+    }
+    out
+}
+
+#[derive(PartialEq, PartialOrd)]
+struct OrdF64(f64);
+impl Eq for OrdF64 {}
+impl Ord for OrdF64 {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&other.0)
+    }
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@
 //! instead of `O(V L min(V, L))`, and returns exact zeros for a zero matrix.
 
 use super::correlate::ShFactors;
+use super::window::SampledFactors;
 use crate::rng::Rng;
 use crate::sh::{sh_len, Projector};
 
@@ -38,6 +39,12 @@ impl TexelProjector {
 
     /// Rank-`K` SH factors of the row-major `V x L` matrix `m` (finite).
     pub fn factorize(&self, m: &[f64]) -> ShFactors {
+        self.factorize_sampled(m).0
+    }
+
+    /// As [`TexelProjector::factorize`], also returning the factors at the
+    /// sample directions (for the window energies of [`super::window`]).
+    pub fn factorize_sampled(&self, m: &[f64]) -> (ShFactors, SampledFactors) {
         let (nv, nl) = (self.views, self.lights);
         assert_eq!(m.len(), nv * nl);
         let p = self.block();
@@ -92,6 +99,7 @@ impl TexelProjector {
         let n = sh_len(self.l_max);
         let k = self.rank;
         let mut out = ShFactors::zeros(self.l_max, k);
+        let mut sampled = SampledFactors::zeros(k, nv, nl);
         let mut uv = vec![0.0; nv];
         let mut wl = vec![0.0; nl];
         for (c, &s) in order.iter().take(k).enumerate() {
@@ -112,8 +120,14 @@ impl TexelProjector {
             }
             self.view_proj.project_into(&uv, &mut out.view[c * n..(c + 1) * n]);
             self.light_proj.project_into(&wl, &mut out.light[c * n..(c + 1) * n]);
+            for (o, x) in sampled.view[c * nv..(c + 1) * nv].iter_mut().zip(&uv) {
+                *o = *x as f32;
+            }
+            for (o, x) in sampled.light[c * nl..(c + 1) * nl].iter_mut().zip(&wl) {
+                *o = *x as f32;
+            }
         }
-        out
+        (out, sampled)
     }
 }
 

@@ -23,6 +23,7 @@ pub mod factor;
 pub mod frames;
 pub mod refine;
 pub mod reparam;
+pub mod window;
 #[cfg(test)]
 mod tests;
 #[cfg(test)]
@@ -31,15 +32,16 @@ mod truth_tests;
 pub use correlate::{ShFactors, So3Grid};
 pub use frames::Frames;
 pub use reparam::{reparameterize, restore};
+pub use window::{SampleWindow, SampledFactors};
 
 use crate::rng::Rng;
 use crate::sh::wigner::{exp_so3, mat_mul, mat_vec, real_wigner, rot_z, transpose, Mat3, IDENTITY};
 use crate::sh::{sh_len, Hemisphere, Projector};
 use crate::Btf;
-use correlate::{argmax_grid, GridWorkspace, PreparedFactors};
+use correlate::{argmax_grid, grid_candidates, GridWorkspace, PreparedFactors};
 use factor::TexelProjector;
 use rayon::prelude::*;
-use refine::{refine_rotation, RefineReference};
+use refine::{refine_rotation, refine_rotation_windowed, RefineReference};
 use serde::{Deserialize, Serialize};
 
 /// Parameters of the `Align` node (RON field names as below).
@@ -58,6 +60,10 @@ pub struct AlignParams {
     pub tolerance: f64,
     /// Levenberg-Marquardt iterations after the grid search (0 = grid only). Default: 8.
     pub refine_iterations: usize,
+    /// Number of separate grid maxima refined; the best refined one wins
+    /// (1..=8). Default: 1 (more did not help on the synthetic tests: there the wrong
+    /// frames have a higher correlation than the true ones).
+    pub candidates: usize,
     /// Largest tilt of the normal searched on the grid, degrees (1..=180). Default: 90.
     pub max_tilt_deg: f64,
     /// Number of k-means clusters of the material (eq. 5.14; 1 = uniform). Default: 1.
@@ -71,6 +77,11 @@ pub struct AlignParams {
     /// Remove each cluster's mean rotation so frames are relative to the
     /// mean surface frame. Default: true.
     pub center: bool,
+    /// Refine on the window-normalised correlation and re-estimate the
+    /// reference with window-normalised means ([`window`]) instead of the
+    /// plain correlation. Default: false (see the module docs of [`window`]
+    /// for the measured effect).
+    pub window_normalized: bool,
 }
 
 impl Default for AlignParams {
@@ -81,12 +92,14 @@ impl Default for AlignParams {
             iterations: 4,
             tolerance: 1e-3,
             refine_iterations: 8,
+            candidates: 1,
             max_tilt_deg: 90.0,
             clusters: 1,
             cluster_iterations: 4,
             seed: 0,
             hemisphere: Hemisphere::Zero,
             center: true,
+            window_normalized: false,
         }
     }
 }
@@ -125,6 +138,9 @@ impl AlignParams {
         if !(self.max_tilt_deg >= 1.0 && self.max_tilt_deg <= 180.0) {
             return bad("max_tilt_deg", self.max_tilt_deg, "[1, 180]");
         }
+        if !(1..=8).contains(&self.candidates) {
+            return bad("candidates", self.candidates as f64, "1..=8");
+        }
         if self.clusters < 1 {
             return bad("clusters", self.clusters as f64, ">= 1");
         }
@@ -150,6 +166,22 @@ pub struct Alignment {
 /// Per-texel SH factors of a BTF (channels averaged), after checking every
 /// sample is finite. Parallel over texels, deterministic.
 pub fn texel_factors(btf: &Btf, p: &AlignParams) -> Result<Vec<ShFactors>, AlignError> {
+    Ok(measure(btf, p)?.funcs)
+}
+
+/// The texels of a BTF prepared for alignment: SH factors, the same factors
+/// at the sample directions, the sampling's window and the projector (to
+/// turn a sampled reference into factors the same way).
+pub struct Measured {
+    pub funcs: Vec<ShFactors>,
+    pub samples: Vec<SampledFactors>,
+    pub window: SampleWindow,
+    pub projector: TexelProjector,
+}
+
+/// [`Measured`] texels of a BTF (channels averaged), after checking every
+/// sample is finite. Parallel over texels, deterministic.
+pub fn measure(btf: &Btf, p: &AlignParams) -> Result<Measured, AlignError> {
     p.validate()?;
     if let Some((c, x, y, v, l)) = btf.find_non_finite() {
         let texel = y * btf.width() + x;
@@ -159,12 +191,12 @@ pub fn texel_factors(btf: &Btf, p: &AlignParams) -> Result<Vec<ShFactors>, Align
     let tp = TexelProjector::new(
         p.band,
         p.rank,
-        Projector::for_sampling_with(p.band, btf.views(), p.hemisphere),
-        Projector::for_sampling_with(p.band, btf.lights(), p.hemisphere),
+        Projector::for_sampling_interpolated(p.band, btf.views(), p.hemisphere),
+        Projector::for_sampling_interpolated(p.band, btf.lights(), p.hemisphere),
     );
     let channels = btf.channels();
     let inv = 1.0 / channels as f64;
-    Ok((0..btf.texels())
+    let (funcs, samples): (Vec<ShFactors>, Vec<SampledFactors>) = (0..btf.texels())
         .into_par_iter()
         .map_init(Vec::new, |m: &mut Vec<f64>, j| {
             m.clear();
@@ -174,21 +206,43 @@ pub fn texel_factors(btf: &Btf, p: &AlignParams) -> Result<Vec<ShFactors>, Align
                     *o += x as f64 * inv;
                 }
             }
-            tp.factorize(m)
+            tp.factorize_sampled(m)
         })
-        .collect())
+        .unzip();
+    let window = SampleWindow::new(p.band, btf.views(), btf.lights());
+    Ok(Measured { funcs, samples, window, projector: tp })
+}
+
+/// The sample-space side of the window-normalised alignment.
+#[derive(Clone, Copy)]
+pub struct Windowed<'a> {
+    pub samples: &'a [SampledFactors],
+    pub window: &'a SampleWindow,
+    pub projector: &'a TexelProjector,
 }
 
 /// A reference prepared for aligning many texels to it.
 pub struct PreparedReference {
     pub grid_side: PreparedFactors,
     pub refine_side: RefineReference,
+    /// The reference at the sample directions, for the window-normalised refinement.
+    pub samples: Option<SampledFactors>,
     pub zero: bool,
 }
 
 impl PreparedReference {
     pub fn new(a: &ShFactors) -> Self {
-        Self { grid_side: PreparedFactors::new(a), refine_side: RefineReference::new(a), zero: a.norm2() <= 0.0 }
+        Self {
+            grid_side: PreparedFactors::new(a),
+            refine_side: RefineReference::new(a),
+            samples: None,
+            zero: a.norm2() <= 0.0,
+        }
+    }
+
+    /// A reference known at the sample directions too.
+    pub fn with_samples(a: &ShFactors, samples: SampledFactors) -> Self {
+        Self { samples: Some(samples), ..Self::new(a) }
     }
 }
 
@@ -200,14 +254,18 @@ pub struct AlignWorkspace {
 }
 
 /// Aligns one reflectance function `b` to a prepared reference: grid
-/// maximum of eq. 5.13, then refinement. Returns the rotation `R` (with
-/// `b ~ R a`) and its correlation. A zero `b` or zero reference gives the
-/// identity with correlation 0.
+/// maximum of eq. 5.13, then refinement, of the window-normalised
+/// correlation ([`window`]) when both the reference and `b` are known at
+/// the sample directions (`b_samples`), else of the plain one. Returns the
+/// rotation `R` (with `b ~ R a`) and its (unnormalised) correlation. A zero
+/// `b` or zero reference gives the identity with correlation 0.
 pub fn align_one(
     grid: &So3Grid,
     reference: &PreparedReference,
     b: &ShFactors,
+    b_samples: Option<(&SampledFactors, &SampleWindow)>,
     refine_iterations: usize,
+    candidates: usize,
     ws: &mut AlignWorkspace,
 ) -> (Mat3, f64) {
     if reference.zero || b.norm2() <= 0.0 {
@@ -215,32 +273,47 @@ pub fn align_one(
     }
     ws.values.resize(grid.len(), 0.0);
     grid.correlate4(&reference.grid_side, &PreparedFactors::new(b), &mut ws.grid, &mut ws.values);
-    let idx = argmax_grid(grid, &ws.values);
-    let r0 = grid.rotation(idx);
     if refine_iterations == 0 {
-        return (r0, ws.values[idx]);
+        let idx = argmax_grid(grid, &ws.values);
+        return (grid.rotation(idx), ws.values[idx]);
     }
-    let out = refine_rotation(&reference.refine_side, b, &r0, refine_iterations);
-    (out.rotation, out.correlation)
+    let mut best: Option<(Mat3, f64)> = None;
+    for idx in grid_candidates(grid, &ws.values, candidates) {
+        let r0 = grid.rotation(idx);
+        let out = match (&reference.samples, b_samples) {
+            (Some(a_s), Some((b_s, win))) => {
+                refine_rotation_windowed(&reference.refine_side, a_s, b, b_s, win, &r0, refine_iterations)
+            }
+            _ => refine_rotation(&reference.refine_side, b, &r0, refine_iterations),
+        };
+        // Strictly better only: the first candidate (the grid maximum) wins ties.
+        if best.is_none_or(|(_, c)| out.correlation > c * (1.0 + 1e-12) + 1e-300) {
+            best = Some((out.rotation, out.correlation));
+        }
+    }
+    best.expect("at least one candidate")
 }
 
 const CHUNK: usize = 256;
 
-/// Mean of the aligned functions `D(R_x)^T b_x` over `members` (Algorithm 1,
-/// line 8), truncated to rank `k` by SVD of its SH tensor. Summed in fixed
-/// chunks combined in order, so the thread count does not change the result.
-pub fn mean_aligned(funcs: &[ShFactors], members: &[usize], rotations: &[Mat3], k: usize) -> ShFactors {
+/// Sum of the aligned functions `D(R_x)^T b_x` over `members` as an
+/// `n x n` SH tensor (view rows), and the number of non-zero members.
+/// Summed in fixed chunks combined in order, so the thread count does not
+/// change the result.
+fn aligned_tensor_sum(funcs: &[ShFactors], members: &[usize], rotations: &[Mat3]) -> (Vec<f64>, usize) {
     let l_max = funcs[0].l_max;
     let n = sh_len(l_max);
-    let partial: Vec<Vec<f64>> = members
+    let partial: Vec<(Vec<f64>, usize)> = members
         .par_chunks(CHUNK)
         .map(|chunk| {
             let mut t = vec![0.0; n * n];
+            let mut count = 0;
             for &x in chunk {
                 let b = &funcs[x];
                 if b.norm2() <= 0.0 {
                     continue;
                 }
+                count += 1;
                 let a = b.rotated(&real_wigner(l_max, &rotations[x]), true);
                 for c in 0..a.k {
                     let (v, l) = (a.view_comp(c), a.light_comp(c));
@@ -254,18 +327,92 @@ pub fn mean_aligned(funcs: &[ShFactors], members: &[usize], rotations: &[Mat3], 
                     }
                 }
             }
-            t
+            (t, count)
         })
         .collect();
     let mut t = vec![0.0; n * n];
-    for part in &partial {
+    let mut count = 0;
+    for (part, c) in &partial {
+        count += c;
         for (o, x) in t.iter_mut().zip(part) {
             *o += x;
         }
     }
+    (t, count)
+}
+
+/// Mean of the aligned functions `D(R_x)^T b_x` over `members` (Algorithm 1,
+/// line 8), truncated to rank `k` by SVD of its SH tensor.
+pub fn mean_aligned(funcs: &[ShFactors], members: &[usize], rotations: &[Mat3], k: usize) -> ShFactors {
+    let (mut t, _) = aligned_tensor_sum(funcs, members, rotations);
     let inv = 1.0 / members.len().max(1) as f64;
     t.iter_mut().for_each(|x| *x *= inv);
-    truncate_tensor(l_max, &t, k)
+    truncate_tensor(funcs[0].l_max, &t, k)
+}
+
+/// Window-normalised mean of the aligned functions (Algorithm 1, line 8,
+/// with the windows of [`window`]): at every reference-frame sample pair,
+/// the sum of the aligned functions divided by the number of texels that
+/// measured it (`sum_x s(R_x w_v) s(R_x w_l)`, floored at a tenth of the
+/// members), so the reference is not darkened towards its horizon by
+/// texels tilted away from it. Then factorized like a texel, so the
+/// reference is known at the samples and in SH.
+pub fn mean_aligned_windowed(
+    funcs: &[ShFactors],
+    w: Windowed<'_>,
+    members: &[usize],
+    rotations: &[Mat3],
+) -> (ShFactors, SampledFactors) {
+    let (t, count) = aligned_tensor_sum(funcs, members, rotations);
+    let (nv, nl) = (w.window.views.dirs.len(), w.window.lights.dirs.len());
+    let partial: Vec<Vec<f64>> = members
+        .par_chunks(CHUNK)
+        .map(|chunk| {
+            let mut d = vec![0.0; nv * nl];
+            let (mut cv, mut cl) = (vec![0.0; nv], vec![0.0; nl]);
+            for &x in chunk {
+                if funcs[x].norm2() <= 0.0 {
+                    continue;
+                }
+                w.window.coverage(&rotations[x], &mut cv, &mut cl);
+                for (row, &a) in d.chunks_exact_mut(nl).zip(&cv) {
+                    if a != 0.0 {
+                        for (o, b) in row.iter_mut().zip(&cl) {
+                            *o += a * b;
+                        }
+                    }
+                }
+            }
+            d
+        })
+        .collect();
+    let mut cover = vec![0.0; nv * nl];
+    for part in &partial {
+        for (o, x) in cover.iter_mut().zip(part) {
+            *o += x;
+        }
+    }
+    let floor = (0.1 * count as f64).max(f64::MIN_POSITIVE);
+    let mut values = w.window.evaluate_tensor(&t);
+    for (v, c) in values.iter_mut().zip(&cover) {
+        *v /= c.max(floor);
+    }
+    w.projector.factorize_sampled(&values)
+}
+
+/// A reference given in SH (a cluster centre) made known at the samples:
+/// evaluated there and factorized like a texel.
+fn sampled_reference(a: &ShFactors, w: Windowed<'_>) -> (ShFactors, SampledFactors) {
+    let n = sh_len(a.l_max);
+    let mut t = vec![0.0; n * n];
+    for c in 0..a.k {
+        for (p, &vp) in a.view_comp(c).iter().enumerate() {
+            for (o, lq) in t[p * n..(p + 1) * n].iter_mut().zip(a.light_comp(c)) {
+                *o += vp * lq;
+            }
+        }
+    }
+    w.projector.factorize_sampled(&w.window.evaluate_tensor(&t))
 }
 
 /// Rank-`k` factors of an `n x n` SH tensor (view rows, light columns).
@@ -296,37 +443,54 @@ pub fn grid_for(p: &AlignParams) -> So3Grid {
 }
 
 /// Aligns every member to `reference` (one pass of Algorithm 1, lines 5-7;
-/// parallel over members, results in member order).
+/// parallel over members in fixed chunks, results in member order). With
+/// `windowed` (and a reference with samples) the refinement maximises the
+/// window-normalised correlation.
 pub fn align_to_reference(
     grid: &So3Grid,
     funcs: &[ShFactors],
+    windowed: Option<Windowed<'_>>,
     members: &[usize],
-    reference: &ShFactors,
+    reference: &PreparedReference,
     p: &AlignParams,
 ) -> Vec<(Mat3, f64)> {
-    let prep = PreparedReference::new(reference);
     members
-        .par_iter()
-        .map_init(AlignWorkspace::default, |ws, &x| align_one(grid, &prep, &funcs[x], p.refine_iterations, ws))
+        .par_chunks(16)
+        .map_init(AlignWorkspace::default, |ws, chunk| {
+            chunk
+                .iter()
+                .map(|&x| {
+                    let bs = windowed.map(|w| (&w.samples[x], w.window));
+                    align_one(grid, reference, &funcs[x], bs, p.refine_iterations, p.candidates, ws)
+                })
+                .collect::<Vec<_>>()
+        })
+        .flatten()
         .collect()
 }
 
 /// Algorithm 1 on one cluster: returns per-member rotations and
 /// correlations (written into the full-size slices), the reference and the
 /// history of total correlations.
+#[allow(clippy::too_many_arguments)]
 fn align_cluster(
     grid: &So3Grid,
     funcs: &[ShFactors],
+    windowed: Option<Windowed<'_>>,
     members: &[usize],
-    init: ShFactors,
+    init: (ShFactors, Option<SampledFactors>),
     p: &AlignParams,
     rotations: &mut [Mat3],
     correlations: &mut [f64],
 ) -> (ShFactors, Vec<f64>) {
-    let mut reference = init;
+    let (mut reference, mut ref_samples) = init;
     let mut history = Vec::new();
     for _ in 0..p.iterations {
-        let res = align_to_reference(grid, funcs, members, &reference, p);
+        let prep = match &ref_samples {
+            Some(s) => PreparedReference::with_samples(&reference, s.clone()),
+            None => PreparedReference::new(&reference),
+        };
+        let res = align_to_reference(grid, funcs, windowed, members, &prep, p);
         for (&x, &(r, c)) in members.iter().zip(&res) {
             rotations[x] = r;
             correlations[x] = c;
@@ -337,13 +501,19 @@ fn align_cluster(
         if reference.norm2() <= 0.0 {
             break;
         }
-        let next = mean_aligned(funcs, members, rotations, p.rank);
         if let Some(prev) = prev {
             if total - prev <= p.tolerance * total.abs() {
                 break;
             }
         }
-        reference = next;
+        match windowed {
+            Some(w) => {
+                let (next, s) = mean_aligned_windowed(funcs, w, members, rotations);
+                reference = next;
+                ref_samples = Some(s);
+            }
+            None => reference = mean_aligned(funcs, members, rotations, p.rank),
+        }
     }
     (reference, history)
 }
@@ -422,7 +592,7 @@ fn distance(
     if a_norm <= 0.0 || bn <= 0.0 {
         return (1.0, IDENTITY);
     }
-    let (r, c) = align_one(grid, prep, b, p.refine_iterations, ws);
+    let (r, c) = align_one(grid, prep, b, None, p.refine_iterations, p.candidates, ws);
     (1.0 - c / (a_norm * bn), r)
 }
 
@@ -504,22 +674,47 @@ pub fn cluster_functions(funcs: &[ShFactors], p: &AlignParams) -> Result<(Vec<u3
     Ok((labels, centers))
 }
 
-/// Algorithm 1 (with k-means for `clusters > 1`) on precomputed factors.
+/// Algorithm 1 (with k-means for `clusters > 1`) on precomputed factors,
+/// with the plain (unnormalised) correlation: for functions known only in
+/// SH. [`align_measured`] is the window-normalised version for BTF texels.
 pub fn align_functions(funcs: &[ShFactors], p: &AlignParams) -> Result<Alignment, AlignError> {
+    align_impl(funcs, None, p)
+}
+
+/// Algorithm 1 (with k-means for `clusters > 1`) on measured texels, with
+/// the window-normalised refinement and reference ([`window`]).
+pub fn align_measured(m: &Measured, p: &AlignParams) -> Result<Alignment, AlignError> {
+    let w = Windowed { samples: &m.samples, window: &m.window, projector: &m.projector };
+    align_impl(&m.funcs, p.window_normalized.then_some(w), p)
+}
+
+fn align_impl(funcs: &[ShFactors], windowed: Option<Windowed<'_>>, p: &AlignParams) -> Result<Alignment, AlignError> {
     p.validate()?;
     let n = funcs.len();
     let grid = grid_for(p);
     let mut rotations = vec![IDENTITY; n];
     let mut correlations = vec![0.0; n];
     let (labels, inits) = if p.clusters > 1 {
-        cluster_functions(funcs, p)?
+        let (labels, centres) = cluster_functions(funcs, p)?;
+        let inits = centres
+            .into_iter()
+            .map(|c| match windowed {
+                Some(w) => {
+                    let (f, s) = sampled_reference(&c, w);
+                    (f, Some(s))
+                }
+                None => (c, None),
+            })
+            .collect();
+        (labels, inits)
     } else {
         let all: Vec<usize> = (0..n).collect();
         let mut rng = Rng::new(p.seed);
         let init = if n == 0 {
-            ShFactors::zeros(p.band, p.rank)
+            (ShFactors::zeros(p.band, p.rank), None)
         } else {
-            funcs[pick_reference(funcs, &all, &mut rng)].clone()
+            let x = pick_reference(funcs, &all, &mut rng);
+            (funcs[x].clone(), windowed.map(|w| w.samples[x].clone()))
         };
         (vec![0; n], vec![init])
     };
@@ -528,11 +723,12 @@ pub fn align_functions(funcs: &[ShFactors], p: &AlignParams) -> Result<Alignment
     for (ci, init) in inits.into_iter().enumerate() {
         let members: Vec<usize> = (0..n).filter(|&x| labels[x] == ci as u32).collect();
         if members.is_empty() {
-            references.push(init);
+            references.push(init.0);
             history.push(Vec::new());
             continue;
         }
-        let (mut reference, h) = align_cluster(&grid, funcs, &members, init, p, &mut rotations, &mut correlations);
+        let (mut reference, h) =
+            align_cluster(&grid, funcs, windowed, &members, init, p, &mut rotations, &mut correlations);
         if p.center {
             let g = center_frames(&members, &mut rotations, &correlations);
             reference = reference.rotated(&real_wigner(p.band, &g), false);
@@ -543,10 +739,10 @@ pub fn align_functions(funcs: &[ShFactors], p: &AlignParams) -> Result<Alignment
     Ok(Alignment { rotations, correlations, labels, history, references })
 }
 
-/// Aligns a BTF: [`texel_factors`] then [`align_functions`]; returns the
-/// frames and the full result.
+/// Aligns a BTF: [`measure`] then [`align_measured`]; returns the frames
+/// and the full result.
 pub fn align_btf(btf: &Btf, p: &AlignParams) -> Result<(Frames, Alignment), AlignError> {
-    let funcs = texel_factors(btf, p)?;
-    let a = align_functions(&funcs, p)?;
+    let m = measure(btf, p)?;
+    let a = align_measured(&m, p)?;
     Ok((Frames::from_rotations(btf.width(), btf.height(), &a.rotations), a))
 }

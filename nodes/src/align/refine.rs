@@ -9,6 +9,7 @@
 //! precomputed once per reference.
 
 use super::correlate::{dot, ShFactors};
+use super::window::{Local, SampleWindow, SampledFactors};
 use crate::sh::sh_len;
 use crate::sh::wigner::{exp_so3, generators, mat_mul, real_wigner, Mat3, ShBlocks};
 
@@ -135,15 +136,16 @@ pub struct Refined {
     pub iterations: usize,
 }
 
-/// Refines `start` to a local maximum of the correlation of `b` with the
-/// reference. Never decreases the correlation; the step is damped
-/// (`(-H + lambda I) w = g`) and capped at 0.3 rad, so flat directions (a
-/// free twist of an isotropic function) do not move the frame.
-pub fn refine_rotation(reference: &RefineReference, b: &ShFactors, start: &Mat3, max_iterations: usize) -> Refined {
-    assert_eq!(sh_len(reference.l_max), sh_len(b.l_max));
+/// Damped Newton (Levenberg-Marquardt) ascent of an objective over
+/// rotations `R exp([w]x)`. `eval(R)` returns the objective with its
+/// gradient and Hessian at `w = 0` and the correlation to report, or `None`
+/// where the objective is undefined (then the step is rejected). Never
+/// decreases the objective; the step is capped at 0.3 rad, so flat
+/// directions (a free twist of an isotropic function) do not move the frame.
+fn ascend(start: &Mat3, max_iterations: usize, eval: impl Fn(&Mat3) -> Option<(Local, f64)>) -> Option<Refined> {
     let mut r = *start;
-    let (mut f, mut g, mut h) = reference.evaluate(b, &r);
-    let scale = h.iter().flatten().map(|x| x.abs()).fold(0.0, f64::max).max(f.abs()).max(f64::MIN_POSITIVE);
+    let ((mut f, mut g, mut h), mut c) = eval(&r)?;
+    let scale = h.iter().flatten().map(|x| x.abs()).fold(0.0, f64::max).max(f64::MIN_POSITIVE);
     let mut lambda = 1e-3 * scale;
     let mut it = 0;
     while it < max_iterations {
@@ -170,22 +172,81 @@ pub fn refine_rotation(reference: &RefineReference, b: &ShFactors, start: &Mat3,
             w.iter_mut().for_each(|x| *x *= 0.3 / norm);
         }
         let cand = mat_mul(&r, &exp_so3(w));
-        let (fc, gc, hc) = reference.evaluate(b, &cand);
-        if fc > f {
-            r = cand;
-            (f, g, h) = (fc, gc, hc);
-            lambda = (lambda / 3.0).max(1e-9 * scale);
-            if norm < 1e-8 {
-                break;
+        match eval(&cand) {
+            Some(((fc, gc, hc), cc)) if fc > f => {
+                r = cand;
+                (f, g, h, c) = (fc, gc, hc, cc);
+                lambda = (lambda / 3.0).max(1e-9 * scale);
+                if norm < 1e-8 {
+                    break;
+                }
             }
-        } else {
-            lambda *= 10.0;
-            if norm < 1e-10 || lambda > 1e12 * scale {
-                break;
+            _ => {
+                lambda *= 10.0;
+                if norm < 1e-10 || lambda > 1e12 * scale {
+                    break;
+                }
             }
         }
     }
-    Refined { rotation: r, correlation: f, iterations: it }
+    Some(Refined { rotation: r, correlation: c, iterations: it })
+}
+
+/// Refines `start` to a local maximum of the correlation of `b` with the
+/// reference (eq. 5.13, unnormalised).
+pub fn refine_rotation(reference: &RefineReference, b: &ShFactors, start: &Mat3, max_iterations: usize) -> Refined {
+    assert_eq!(sh_len(reference.l_max), sh_len(b.l_max));
+    ascend(start, max_iterations, |r| {
+        let local = reference.evaluate(b, r);
+        Some((local, local.0))
+    })
+    .expect("the unnormalised objective is always defined")
+}
+
+/// Log of the window-normalised correlation `C / sqrt(E_a E_b)` (see
+/// [`super::window`]) with gradient and Hessian; `None` unless `C`, `E_a`
+/// and `E_b` are positive.
+pub fn log_ncc(
+    reference: &RefineReference,
+    a_s: &SampledFactors,
+    b: &ShFactors,
+    b_s: &SampledFactors,
+    win: &SampleWindow,
+    r: &Mat3,
+) -> Option<(Local, f64)> {
+    let (n, gn, hn) = reference.evaluate(b, r);
+    let (ea, ga, ha) = win.reference_energy(a_s, r);
+    let (eb, gb, hb) = win.texel_energy(b_s, r);
+    if !(n > 0.0 && ea > 0.0 && eb > 0.0) || !(n.is_finite() && ea.is_finite() && eb.is_finite()) {
+        return None;
+    }
+    let f = n.ln() - 0.5 * ea.ln() - 0.5 * eb.ln();
+    let mut g = [0.0; 3];
+    let mut h = [[0.0; 3]; 3];
+    for i in 0..3 {
+        g[i] = gn[i] / n - 0.5 * ga[i] / ea - 0.5 * gb[i] / eb;
+        for j in 0..3 {
+            h[i][j] = hn[i][j] / n - gn[i] * gn[j] / (n * n) - 0.5 * (ha[i][j] / ea - ga[i] * ga[j] / (ea * ea))
+                - 0.5 * (hb[i][j] / eb - gb[i] * gb[j] / (eb * eb));
+        }
+    }
+    Some(((f, g, h), n))
+}
+
+/// Refines `start` to a local maximum of the window-normalised correlation
+/// ([`log_ncc`]); falls back to [`refine_rotation`] where it is undefined
+/// (a correlation that is not positive at the start).
+pub fn refine_rotation_windowed(
+    reference: &RefineReference,
+    a_s: &SampledFactors,
+    b: &ShFactors,
+    b_s: &SampledFactors,
+    win: &SampleWindow,
+    start: &Mat3,
+    max_iterations: usize,
+) -> Refined {
+    ascend(start, max_iterations, |r| log_ncc(reference, a_s, b, b_s, win, r))
+        .unwrap_or_else(|| refine_rotation(reference, b, start, max_iterations))
 }
 
 #[cfg(test)]

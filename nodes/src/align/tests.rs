@@ -147,7 +147,7 @@ fn stiff_cases_give_finite_deterministic_frames() {
     // the isotropic function aligned to itself keeps its normal.
     let grid = So3Grid::new(p.band, std::f64::consts::FRAC_PI_2);
     let prep = PreparedReference::new(&iso);
-    let (r, _) = align_one(&grid, &prep, &iso, p.refine_iterations, &mut AlignWorkspace::default());
+    let (r, _) = align_one(&grid, &prep, &iso, None, p.refine_iterations, p.candidates, &mut AlignWorkspace::default());
     assert!(r[2][2] > 1.0 - 1e-9, "normal tilted: {r:?}");
 }
 

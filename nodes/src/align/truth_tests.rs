@@ -101,7 +101,7 @@ fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let s = Sampling::rings(5, 75.0);
     let truth = true_frames(w, h);
     let btf = render(w, h, &s, &truth);
-    let (frames, _) = align_btf(&btf, &AlignParams::default()).unwrap();
+    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
     // Frames are defined up to one global rotation: remove the best one.
     let found: Vec<Mat3> = (0..frames.texels()).map(|j| frames.rotation(j)).collect();
     let mut m = [[0.0; 3]; 3];
@@ -218,7 +218,7 @@ fn quantiles(v: &[f64]) -> String {
 #[ignore = "prints the error distribution on the synth ground truth; the 2 / 5 degree medians are not met yet"]
 fn frames_of_the_synthetic_height_field_btf() {
     let (btf, truth, dark) = synth_case();
-    let (frames, _) = align_btf(&btf, &AlignParams::default()).unwrap();
+    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
     let found: Vec<Mat3> = (0..frames.texels()).map(|j| frames.rotation(j)).collect();
     let keep: Vec<usize> = (0..found.len()).filter(|&j| dark[j] < 0.5).collect();
     let f: Vec<Mat3> = keep.iter().map(|&j| found[j]).collect();
@@ -237,4 +237,74 @@ fn frames_of_the_synthetic_height_field_btf() {
     }
     let (mn, mt) = (median(ne), median(te));
     assert!(mn < 2.0 && mt < 5.0, "normal median {mn}, tangent median {mt}");
+}
+
+#[test]
+#[ignore = "diagnostic"]
+fn diag_objective_at_truth() {
+    let (w, h) = (6, 6);
+    let s = match std::env::var("DIAG_RINGS").ok().and_then(|x| x.parse().ok()) {
+        Some(r) => Sampling::rings(r, 80.0),
+        None => Sampling::rings(5, 75.0),
+    };
+    let truth = true_frames(w, h);
+    let btf = render(w, h, &s, &truth);
+    let band = std::env::var("DIAG_BAND").ok().and_then(|x| x.parse().ok()).unwrap_or(8);
+    let mirror = std::env::var("DIAG_MIRROR").is_ok();
+    let p = AlignParams {
+        band,
+        hemisphere: if mirror { crate::sh::Hemisphere::Mirror } else { crate::sh::Hemisphere::Zero },
+        ..AlignParams::default()
+    };
+    let m = measure(&btf, &p).unwrap();
+    let grid = grid_for(&p);
+    let x0 = 0;
+    let err = |rt: &Mat3, r: &Mat3| {
+        let a = rotation_angle(&mat_mul(&transpose(rt), r));
+        let b = rotation_angle(&mat_mul(&transpose(&mat_mul(rt, &euler_zyz(std::f64::consts::PI, 0.0, 0.0))), r));
+        a.min(b).to_degrees()
+    };
+    let prep = PreparedReference::with_samples(&m.funcs[x0], m.samples[x0].clone());
+    let plain = PreparedReference::new(&m.funcs[x0]);
+    let mut ws = AlignWorkspace::default();
+    for x in [3, 7, 10, 14, 20, 27] {
+        let rt = mat_mul(&truth[x], &transpose(&truth[x0]));
+        let rt = mat_mul(&rt, &euler_zyz(0.0, 0.0, 0.0));
+        let (rw, _) = align_one(&grid, &prep, &m.funcs[x], Some((&m.samples[x], &m.window)), 20, 3, &mut ws);
+        let (rp, _) = align_one(&grid, &plain, &m.funcs[x], None, 20, 3, &mut ws);
+        let ncc = |r: &Mat3| {
+            refine::log_ncc(&prep.refine_side, &m.samples[x0], &m.funcs[x], &m.samples[x], &m.window, r)
+                .map(|((f, _, _), c)| (f.exp(), c))
+        };
+        eprintln!(
+            "x {x}: tilt {:.1}; windowed err {:.2} deg, plain err {:.2} deg; ncc truth {:?} windowed {:?} plain {:?}",
+            truth[x][2][2].acos().to_degrees(),
+            err(&rt, &rw),
+            err(&rt, &rp),
+            ncc(&rt),
+            ncc(&rw),
+            ncc(&rp)
+        );
+    }
+}
+
+fn diag_params() -> AlignParams {
+    let env = |k: &str| std::env::var(k).ok().and_then(|x| x.parse::<f64>().ok());
+    let mut p = AlignParams::default();
+    if let Some(b) = env("DIAG_BAND") {
+        p.band = b as usize;
+    }
+    if let Some(b) = env("DIAG_ITER") {
+        p.iterations = b as usize;
+    }
+    if std::env::var("DIAG_MIRROR").is_ok() {
+        p.hemisphere = crate::sh::Hemisphere::Mirror;
+    }
+    if let Some(b) = env("DIAG_CAND") {
+        p.candidates = b as usize;
+    }
+    if std::env::var("DIAG_WIN").is_ok() {
+        p.window_normalized = true;
+    }
+    p
 }

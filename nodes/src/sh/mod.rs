@@ -166,6 +166,22 @@ impl Quadrature {
         Self { dirs, weights }
     }
 
+    /// Gauss-Legendre in `cos t` over `(0, 1)` times uniform `p`: the upper
+    /// hemisphere only (for functions that are zero below it).
+    pub fn gauss_hemisphere(n_theta: usize, n_phi: usize) -> Self {
+        let mut q = Self::gauss_sphere(n_theta, n_phi);
+        for (d, w) in q.dirs.iter_mut().zip(q.weights.iter_mut()) {
+            // x in (-1, 1) -> z = (x + 1) / 2, dz = dx / 2.
+            let z = 0.5 * (d[2] + 1.0);
+            let s_old = (1.0 - d[2] * d[2]).max(0.0).sqrt();
+            let s_new = (1.0 - z * z).max(0.0).sqrt();
+            let f = if s_old > 0.0 { s_new / s_old } else { 0.0 };
+            *d = [d[0] * f, d[1] * f, z];
+            *w *= 0.5;
+        }
+        q
+    }
+
     /// A BTF direction set with its solid angles (`Sampling::solid_angles`,
     /// summing to 2 pi): the quadrature of a function that is zero on the
     /// lower hemisphere.
@@ -202,6 +218,35 @@ impl Projector {
     /// Projector of a BTF direction set, lower hemisphere zero (module docs).
     pub fn for_sampling(l_max: usize, s: &Sampling) -> Self {
         Self::new(l_max, &Quadrature::for_sampling(s))
+    }
+
+    /// Projector of a BTF direction set through interpolation: the sampled
+    /// function is interpolated ([`Sampling::interpolate`]) onto a
+    /// Gauss-Legendre hemisphere rule of `(2L+2) x (4L+4)` nodes, which is
+    /// then integrated. Still one `sh_len x samples` matrix, but far less
+    /// aliased than integrating the samples with their solid angles: a sparse
+    /// sampling (a few rings) integrated directly is not rotation
+    /// equivariant (a rotated function's coefficients differ from the rotated
+    /// coefficients by much more than at the nodes of the fine rule), and
+    /// equivariance is what the alignment relies on.
+    pub fn for_sampling_interpolated(l_max: usize, s: &Sampling, hemisphere: Hemisphere) -> Self {
+        let q = Quadrature::gauss_hemisphere(2 * l_max + 2, 4 * l_max + 4);
+        let fine = Self::new(l_max, &q);
+        let nc = sh_len(l_max);
+        let ns = s.len();
+        let mut matrix = vec![0.0; nc * ns];
+        for (g, d) in q.dirs.iter().enumerate() {
+            for (i, w) in s.interpolate(*d) {
+                for c in 0..nc {
+                    matrix[c * ns + i] += w * fine.matrix[c * q.dirs.len() + g];
+                }
+            }
+        }
+        let p = Self { l_max, matrix, samples: ns };
+        match hemisphere {
+            Hemisphere::Zero => p,
+            Hemisphere::Mirror => p.mirrored(),
+        }
     }
 
     /// Projector of a BTF direction set with the lower hemisphere treated as
