@@ -81,9 +81,87 @@ pub fn reparameterize(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
     resample(btf, frames, false)
 }
 
-/// Inverse of [`reparameterize`]: back to the BTF's original frame.
-pub fn restore(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
+/// Inverse of [`reparameterize`] by interpolation: reads the local-frame
+/// data at `R_x^T w`. Blurs a second time, so the round trip
+/// `restore_interpolated(reparameterize(b))` loses more than either step.
+pub fn restore_interpolated(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
     resample(btf, frames, true)
+}
+
+/// Default regularisation of [`restore`].
+pub const RESTORE_LAMBDA: f64 = 0.05;
+
+/// Row-major `V x V` matrix of the resampling at `R w_v` (row `v`).
+fn interp_matrix(s: &Sampling, r: &Mat3) -> nalgebra::DMatrix<f64> {
+    let n = s.len();
+    let mut m = nalgebra::DMatrix::zeros(n, n);
+    for (v, w) in weights(s, r).into_iter().enumerate() {
+        for (i, x) in w {
+            m[(v, i)] += x;
+        }
+    }
+    m
+}
+
+/// Inverse of [`reparameterize`] as a regularised least-squares problem:
+/// per texel, with `P = P_v (x) P_l` the (separable) resampling that
+/// [`reparameterize`] applied and `Q` the interpolating inverse,
+/// `B = argmin |P B - A|^2 + lambda |B - Q A|^2`. For `A = P B0` with `P`
+/// of full rank this returns `B0` up to `O(lambda)`, so the round trip does
+/// not blur twice; samples that `P` never read fall back to `Q A`. Solved in
+/// the eigenbases of `P_v^T P_v` and `P_l^T P_l`:
+/// `B = U_v [(U_v^T R U_l) / (s_v s_l^T + lambda)] U_l^T`.
+pub fn restore(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
+    restore_regularized(btf, frames, RESTORE_LAMBDA)
+}
+
+/// [`restore`] with an explicit `lambda > 0`.
+pub fn restore_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Result<Btf, AlignError> {
+    check(btf, frames)?;
+    let (views, lights) = (btf.views(), btf.lights());
+    let (nv, nl) = (views.len(), lights.len());
+    let a = nv * nl;
+    let channels = btf.channels();
+    let texels = btf.texels();
+    let per: Vec<Vec<f32>> = (0..texels)
+        .into_par_iter()
+        .map(|j| {
+            let r = frames.rotation(j);
+            let rt = transpose(&r);
+            let (pv, pl) = (interp_matrix(views, &r), interp_matrix(lights, &r));
+            let (qv, ql) = (interp_matrix(views, &rt), interp_matrix(lights, &rt));
+            let ev = (pv.transpose() * &pv).symmetric_eigen();
+            let el = (pl.transpose() * &pl).symmetric_eigen();
+            let mut out = vec![0.0f32; channels * a];
+            for c in 0..channels {
+                let src = btf.reflectance(c, j);
+                let am = nalgebra::DMatrix::from_fn(nv, nl, |v, l| src[v * nl + l] as f64);
+                let rhs = pv.transpose() * &am * &pl + (&qv * &am * ql.transpose()) * lambda;
+                let mut cm = ev.eigenvectors.transpose() * rhs * &el.eigenvectors;
+                for v in 0..nv {
+                    for l in 0..nl {
+                        cm[(v, l)] /= ev.eigenvalues[v].max(0.0) * el.eigenvalues[l].max(0.0) + lambda;
+                    }
+                }
+                let b = &ev.eigenvectors * cm * el.eigenvectors.transpose();
+                let dst = &mut out[c * a..(c + 1) * a];
+                for v in 0..nv {
+                    for l in 0..nl {
+                        dst[v * nl + l] = b[(v, l)] as f32;
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let mut data = vec![0.0f32; channels * texels * a];
+    for (j, o) in per.iter().enumerate() {
+        for c in 0..channels {
+            data[(c * texels + j) * a..(c * texels + j + 1) * a].copy_from_slice(&o[c * a..(c + 1) * a]);
+        }
+    }
+    Ok(Btf::from_data(btf.width(), btf.height(), channels, views.clone(), lights.clone(), data)
+        .expect("same shape as the input"))
 }
 
 #[cfg(test)]

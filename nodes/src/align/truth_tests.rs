@@ -308,3 +308,55 @@ fn diag_params() -> AlignParams {
     }
     p
 }
+
+/// A rough BTF from the shipped gravel photograph used as a height map
+/// (box-resampled to `w x w` texels), with the anisotropic lobe of the
+/// synthetic test, shadows and parallax.
+fn gravel_case(w: usize) -> Btf {
+    use crate::synth::{resample, synthesize, Brdf, SynthInputs, SynthParams};
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/data/gravel.png");
+    let img = image::open(path).expect("examples/data/gravel.png").to_luma8();
+    let data = img.pixels().map(|p| p[0] as f32 / 255.0).collect();
+    let full = crate::Image::from_data(img.width() as usize, img.height() as usize, 1, data);
+    let height = resample(&full, w, w);
+    let brdf = Brdf::AshikhminShirley { diffuse: [0.3; 3], specular: [0.4; 3], nu: 6.0, nv: 48.0 };
+    let mut params = SynthParams::new(w, w, brdf);
+    params.flat = false;
+    params.depth = 1.5;
+    let s = Sampling::rings(5, 75.0);
+    synthesize(&SynthInputs { height: &height, tangents: None, albedo: None }, &s, &s, &params).unwrap().btf
+}
+
+/// Compression at equal rank before and after alignment, measured in the
+/// original parameterization, with the estimated frames and with the true
+/// ones, and the error of the reparameterization round trip alone.
+fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Frames>) {
+    let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames).unwrap(), btf);
+    eprintln!("{label}: round trip reparameterize -> restore alone: RMSE {trip:.5}");
+    let aligned = reparameterize(btf, frames).unwrap();
+    let oracle = truth.map(|t| (t, reparameterize(btf, t).unwrap()));
+    for r in [1, 2, 4, 8] {
+        let before = rmse(&rank_r(btf, r), btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), frames).unwrap(), btf);
+        let o = oracle
+            .as_ref()
+            .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t).unwrap(), btf)))
+            .unwrap_or_default();
+        eprintln!(
+            "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}",
+            100.0 * (1.0 - after / before)
+        );
+    }
+}
+
+#[test]
+#[ignore = "prints the compression figures of issue 5 (synthetic and gravel BTFs)"]
+fn compression_gain_at_equal_rank() {
+    let (btf, truth, _) = synth_case();
+    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
+    let t = Frames::from_rotations(btf.width(), btf.height(), &truth);
+    compression_table("synthetic", &btf, &frames, Some(&t));
+    let g = gravel_case(12);
+    let (frames, _) = align_btf(&g, &diag_params()).unwrap();
+    compression_table("gravel", &g, &frames, None);
+}
