@@ -127,8 +127,14 @@ fn main() {
         let s = t.elapsed().as_secs_f64();
         println!("  grid + refinement: {count} functions in {s:.3} s = {:.0} per second", count as f64 / s);
         let t = Instant::now();
-        let _ =
-            align_to_reference(&grid, &funcs, None, &members, &prep, &AlignParams { refine_iterations: 0, ..p.clone() });
+        let _ = align_to_reference(
+            &grid,
+            &funcs,
+            None,
+            &members,
+            &prep,
+            &AlignParams { refine_iterations: 0, ..p.clone() },
+        );
         let s2 = t.elapsed().as_secs_f64();
         println!("  grid only:         {count} functions in {s2:.3} s = {:.0} per second", count as f64 / s2);
         let worst = res.iter().map(|r| r.1).fold(f64::INFINITY, f64::min);

@@ -455,9 +455,18 @@ pub fn grid_candidates(grid: &So3Grid, values: &[f64], count: usize) -> Vec<usiz
     out
 }
 
-#[derive(PartialEq, PartialOrd)]
 struct OrdF64(f64);
+impl PartialEq for OrdF64 {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.total_cmp(&other.0).is_eq()
+    }
+}
 impl Eq for OrdF64 {}
+impl PartialOrd for OrdF64 {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
 impl Ord for OrdF64 {
     fn cmp(&self, other: &Self) -> std::cmp::Ordering {
         self.0.total_cmp(&other.0)
@@ -539,6 +548,21 @@ mod tests {
         let mut vals = vec![0.0; grid.len()];
         grid.correlate4(&PreparedFactors::new(&a), &PreparedFactors::new(&b), &mut GridWorkspace::default(), &mut vals);
         assert_eq!(argmax_grid(&grid, &vals), idx);
+    }
+
+    #[test]
+    fn grid_candidates_are_separate_maxima_best_first() {
+        let grid = So3Grid::new(3, std::f64::consts::PI);
+        let n = grid.n;
+        let at = |b: usize, g: usize, a: usize| (b * n + g) * n + a;
+        let mut vals = vec![0.0; grid.len()];
+        vals[at(2, 3, 0)] = 5.0;
+        // A neighbour across the periodic alpha seam: not a separate maximum.
+        vals[at(2, 3, n - 1)] = 4.5;
+        vals[at(5, 0, 4)] = 3.0;
+        vals[at(0, 6, 6)] = 2.0;
+        assert_eq!(grid_candidates(&grid, &vals, 3), vec![at(2, 3, 0), at(5, 0, 4), at(0, 6, 6)]);
+        assert_eq!(grid_candidates(&grid, &vals, 1), vec![at(2, 3, 0)]);
     }
 
     #[test]

@@ -23,11 +23,11 @@ pub mod factor;
 pub mod frames;
 pub mod refine;
 pub mod reparam;
-pub mod window;
 #[cfg(test)]
 mod tests;
 #[cfg(test)]
 mod truth_tests;
+pub mod window;
 
 pub use correlate::{ShFactors, So3Grid};
 pub use frames::Frames;

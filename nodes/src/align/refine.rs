@@ -217,7 +217,7 @@ pub fn log_ncc(
     let (n, gn, hn) = reference.evaluate(b, r);
     let (ea, ga, ha) = win.reference_energy(a_s, r);
     let (eb, gb, hb) = win.texel_energy(b_s, r);
-    if !(n > 0.0 && ea > 0.0 && eb > 0.0) || !(n.is_finite() && ea.is_finite() && eb.is_finite()) {
+    if !(n > 0.0 && ea > 0.0 && eb > 0.0 && n.is_finite() && ea.is_finite() && eb.is_finite()) {
         return None;
     }
     let f = n.ln() - 0.5 * ea.ln() - 0.5 * eb.ln();
@@ -226,7 +226,9 @@ pub fn log_ncc(
     for i in 0..3 {
         g[i] = gn[i] / n - 0.5 * ga[i] / ea - 0.5 * gb[i] / eb;
         for j in 0..3 {
-            h[i][j] = hn[i][j] / n - gn[i] * gn[j] / (n * n) - 0.5 * (ha[i][j] / ea - ga[i] * ga[j] / (ea * ea))
+            h[i][j] = hn[i][j] / n
+                - gn[i] * gn[j] / (n * n)
+                - 0.5 * (ha[i][j] / ea - ga[i] * ga[j] / (ea * ea))
                 - 0.5 * (hb[i][j] / eb - gb[i] * gb[j] / (eb * eb));
         }
     }

@@ -202,8 +202,30 @@ mod tests {
                 assert!((a.get(0, 0, 0, v, l) - b.get(0, 0, 0, rv, rl)).abs() < 1e-5);
             }
         }
-        let back = restore(&a, &f).unwrap();
-        let e = back.data().iter().zip(b.data()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(e < 1e-5, "{e}");
+        for back in [restore(&a, &f).unwrap(), restore_interpolated(&a, &f).unwrap()] {
+            let e = back.data().iter().zip(b.data()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(e < 1e-5, "{e}");
+        }
+    }
+
+    #[test]
+    fn least_squares_restore_undoes_a_full_rank_resampling_up_to_the_regularisation() {
+        // After a 7 degree tilt the forward resampling still reads almost every
+        // sample of rings(3, 60), so the least-squares inverse recovers the data
+        // nearly exactly (measured 0.012 RMS on values in [0, 2]), while
+        // interpolating back blurs a second time (0.47).
+        let s = Sampling::rings(3, 60.0);
+        let mut b = Btf::zeros(1, 1, 1, s.clone(), s.clone(), 1 << 24).unwrap();
+        for (i, x) in b.data_mut().iter_mut().enumerate() {
+            *x = 1.0 + (i as f32 * 0.37).sin();
+        }
+        let f = Frames::from_rotations(1, 1, &[euler_zyz(0.4, 7f64.to_radians(), -0.2)]);
+        let a = reparameterize(&b, &f).unwrap();
+        let err = |x: &Btf| {
+            let s: f64 = x.data().iter().zip(b.data()).map(|(p, q)| ((p - q) as f64).powi(2)).sum();
+            (s / x.data().len() as f64).sqrt()
+        };
+        let (ls, ip) = (err(&restore_regularized(&a, &f, 1e-6).unwrap()), err(&restore_interpolated(&a, &f).unwrap()));
+        assert!(ls < 0.05 * ip, "least squares {ls}, interpolated {ip}");
     }
 }

@@ -95,7 +95,7 @@ fn rmse(a: &Btf, b: &Btf) -> f64 {
 }
 
 #[test]
-#[ignore = "prints the error distribution; the 2 / 5 degree medians are not met yet (window bias, see the report)"]
+#[ignore = "prints the error distribution; normal median 2.01 deg (bound 2) not met yet, tangent 4.6 deg meets 5"]
 fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let (w, h) = (6, 6);
     let s = Sampling::rings(5, 75.0);
@@ -215,7 +215,7 @@ fn quantiles(v: &[f64]) -> String {
 }
 
 #[test]
-#[ignore = "prints the error distribution on the synth ground truth; the 2 / 5 degree medians are not met yet"]
+#[ignore = "prints the error distribution on the synth ground truth; normal median 3.6 deg (bound 2) not met, tangent 4.7 deg meets 5"]
 fn frames_of_the_synthetic_height_field_btf() {
     let (btf, truth, dark) = synth_case();
     let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
@@ -240,7 +240,7 @@ fn frames_of_the_synthetic_height_field_btf() {
 }
 
 #[test]
-#[ignore = "diagnostic"]
+#[ignore = "diagnostic: plain and window-normalised correlation at the true and the found rotations"]
 fn diag_objective_at_truth() {
     let (w, h) = (6, 6);
     let s = match std::env::var("DIAG_RINGS").ok().and_then(|x| x.parse().ok()) {

@@ -288,7 +288,11 @@ mod tests {
                 let fd = (fp - fm) / (2.0 * eps);
                 assert!((fd - g[k]).abs() < 1e-5 * (1.0 + g[k].abs()), "side {which} g[{k}] {fd} vs {}", g[k]);
                 let hd = (gp[k] - gm[k]) / (2.0 * eps);
-                assert!((hd - h[k][k]).abs() < 1e-4 * (1.0 + h[k][k].abs()), "side {which} h[{k}][{k}] {hd} vs {}", h[k][k]);
+                assert!(
+                    (hd - h[k][k]).abs() < 1e-4 * (1.0 + h[k][k].abs()),
+                    "side {which} h[{k}][{k}] {hd} vs {}",
+                    h[k][k]
+                );
             }
         }
     }
