@@ -19,6 +19,15 @@
 //! a hard cut would make the energies jump whenever a sample crosses the
 //! horizon, and a sample near the horizon stands for a patch that straddles
 //! it anyway.
+//!
+//! Measured (ignored tests in `truth_tests`, rings(5, 75) sampling, L = 8):
+//! the numerator is the SH correlation while the energies are sample sums,
+//! and the two approximations disagree by more than the window bias they
+//! were meant to remove (the normalised correlation at the true rotation is
+//! lower than at the found one), so frames came out worse (synthetic
+//! normal median 11.5 deg against 3.6 deg plain). Hence off by default
+//! (`AlignParams::window_normalized`); a consistent version needs the
+//! numerator on the samples too.
 
 use crate::sh::wigner::{mat_vec, Mat3};
 use crate::sh::{eval_basis, sh_len, Quadrature};
