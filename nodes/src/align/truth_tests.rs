@@ -95,13 +95,13 @@ fn rmse(a: &Btf, b: &Btf) -> f64 {
 }
 
 #[test]
-#[ignore = "prints the error distribution; the 2 / 5 degree medians are not met yet (window bias, see the report)"]
+#[ignore = "prints the error distribution; normal median 2.01 deg (bound 2) not met yet, tangent 4.6 deg meets 5"]
 fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let (w, h) = (6, 6);
     let s = Sampling::rings(5, 75.0);
     let truth = true_frames(w, h);
     let btf = render(w, h, &s, &truth);
-    let (frames, _) = align_btf(&btf, &AlignParams::default()).unwrap();
+    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
     // Frames are defined up to one global rotation: remove the best one.
     let found: Vec<Mat3> = (0..frames.texels()).map(|j| frames.rotation(j)).collect();
     let mut m = [[0.0; 3]; 3];
@@ -215,10 +215,10 @@ fn quantiles(v: &[f64]) -> String {
 }
 
 #[test]
-#[ignore = "prints the error distribution on the synth ground truth; the 2 / 5 degree medians are not met yet"]
+#[ignore = "prints the error distribution on the synth ground truth; normal median 3.6 deg (bound 2) not met, tangent 4.7 deg meets 5"]
 fn frames_of_the_synthetic_height_field_btf() {
     let (btf, truth, dark) = synth_case();
-    let (frames, _) = align_btf(&btf, &AlignParams::default()).unwrap();
+    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
     let found: Vec<Mat3> = (0..frames.texels()).map(|j| frames.rotation(j)).collect();
     let keep: Vec<usize> = (0..found.len()).filter(|&j| dark[j] < 0.5).collect();
     let f: Vec<Mat3> = keep.iter().map(|&j| found[j]).collect();
@@ -237,4 +237,126 @@ fn frames_of_the_synthetic_height_field_btf() {
     }
     let (mn, mt) = (median(ne), median(te));
     assert!(mn < 2.0 && mt < 5.0, "normal median {mn}, tangent median {mt}");
+}
+
+#[test]
+#[ignore = "diagnostic: plain and window-normalised correlation at the true and the found rotations"]
+fn diag_objective_at_truth() {
+    let (w, h) = (6, 6);
+    let s = match std::env::var("DIAG_RINGS").ok().and_then(|x| x.parse().ok()) {
+        Some(r) => Sampling::rings(r, 80.0),
+        None => Sampling::rings(5, 75.0),
+    };
+    let truth = true_frames(w, h);
+    let btf = render(w, h, &s, &truth);
+    let band = std::env::var("DIAG_BAND").ok().and_then(|x| x.parse().ok()).unwrap_or(8);
+    let mirror = std::env::var("DIAG_MIRROR").is_ok();
+    let p = AlignParams {
+        band,
+        hemisphere: if mirror { crate::sh::Hemisphere::Mirror } else { crate::sh::Hemisphere::Zero },
+        ..AlignParams::default()
+    };
+    let m = measure(&btf, &p).unwrap();
+    let grid = grid_for(&p);
+    let x0 = 0;
+    let err = |rt: &Mat3, r: &Mat3| {
+        let a = rotation_angle(&mat_mul(&transpose(rt), r));
+        let b = rotation_angle(&mat_mul(&transpose(&mat_mul(rt, &euler_zyz(std::f64::consts::PI, 0.0, 0.0))), r));
+        a.min(b).to_degrees()
+    };
+    let prep = PreparedReference::with_samples(&m.funcs[x0], m.samples[x0].clone());
+    let plain = PreparedReference::new(&m.funcs[x0]);
+    let mut ws = AlignWorkspace::default();
+    for x in [3, 7, 10, 14, 20, 27] {
+        let rt = mat_mul(&truth[x], &transpose(&truth[x0]));
+        let rt = mat_mul(&rt, &euler_zyz(0.0, 0.0, 0.0));
+        let (rw, _) = align_one(&grid, &prep, &m.funcs[x], Some((&m.samples[x], &m.window)), 20, 3, &mut ws);
+        let (rp, _) = align_one(&grid, &plain, &m.funcs[x], None, 20, 3, &mut ws);
+        let ncc = |r: &Mat3| {
+            refine::log_ncc(&prep.refine_side, &m.samples[x0], &m.funcs[x], &m.samples[x], &m.window, r)
+                .map(|((f, _, _), c)| (f.exp(), c))
+        };
+        eprintln!(
+            "x {x}: tilt {:.1}; windowed err {:.2} deg, plain err {:.2} deg; ncc truth {:?} windowed {:?} plain {:?}",
+            truth[x][2][2].acos().to_degrees(),
+            err(&rt, &rw),
+            err(&rt, &rp),
+            ncc(&rt),
+            ncc(&rw),
+            ncc(&rp)
+        );
+    }
+}
+
+fn diag_params() -> AlignParams {
+    let env = |k: &str| std::env::var(k).ok().and_then(|x| x.parse::<f64>().ok());
+    let mut p = AlignParams::default();
+    if let Some(b) = env("DIAG_BAND") {
+        p.band = b as usize;
+    }
+    if let Some(b) = env("DIAG_ITER") {
+        p.iterations = b as usize;
+    }
+    if std::env::var("DIAG_MIRROR").is_ok() {
+        p.hemisphere = crate::sh::Hemisphere::Mirror;
+    }
+    if let Some(b) = env("DIAG_CAND") {
+        p.candidates = b as usize;
+    }
+    if std::env::var("DIAG_WIN").is_ok() {
+        p.window_normalized = true;
+    }
+    p
+}
+
+/// A rough BTF from the shipped gravel photograph used as a height map
+/// (box-resampled to `w x w` texels), with the anisotropic lobe of the
+/// synthetic test, shadows and parallax.
+fn gravel_case(w: usize) -> Btf {
+    use crate::synth::{resample, synthesize, Brdf, SynthInputs, SynthParams};
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/data/gravel.png");
+    let img = image::open(path).expect("examples/data/gravel.png").to_luma8();
+    let data = img.pixels().map(|p| p[0] as f32 / 255.0).collect();
+    let full = crate::Image::from_data(img.width() as usize, img.height() as usize, 1, data);
+    let height = resample(&full, w, w);
+    let brdf = Brdf::AshikhminShirley { diffuse: [0.3; 3], specular: [0.4; 3], nu: 6.0, nv: 48.0 };
+    let mut params = SynthParams::new(w, w, brdf);
+    params.flat = false;
+    params.depth = 1.5;
+    let s = Sampling::rings(5, 75.0);
+    synthesize(&SynthInputs { height: &height, tangents: None, albedo: None }, &s, &s, &params).unwrap().btf
+}
+
+/// Compression at equal rank before and after alignment, measured in the
+/// original parameterization, with the estimated frames and with the true
+/// ones, and the error of the reparameterization round trip alone.
+fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Frames>) {
+    let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames).unwrap(), btf);
+    eprintln!("{label}: round trip reparameterize -> restore alone: RMSE {trip:.5}");
+    let aligned = reparameterize(btf, frames).unwrap();
+    let oracle = truth.map(|t| (t, reparameterize(btf, t).unwrap()));
+    for r in [1, 2, 4, 8] {
+        let before = rmse(&rank_r(btf, r), btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), frames).unwrap(), btf);
+        let o = oracle
+            .as_ref()
+            .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t).unwrap(), btf)))
+            .unwrap_or_default();
+        eprintln!(
+            "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}",
+            100.0 * (1.0 - after / before)
+        );
+    }
+}
+
+#[test]
+#[ignore = "prints the compression figures of issue 5 (synthetic and gravel BTFs)"]
+fn compression_gain_at_equal_rank() {
+    let (btf, truth, _) = synth_case();
+    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
+    let t = Frames::from_rotations(btf.width(), btf.height(), &truth);
+    compression_table("synthetic", &btf, &frames, Some(&t));
+    let g = gravel_case(12);
+    let (frames, _) = align_btf(&g, &diag_params()).unwrap();
+    compression_table("gravel", &g, &frames, None);
 }
