@@ -9,7 +9,7 @@
 //! be present exactly once. The BTF's size is checked against the memory
 //! budget before it is allocated.
 
-use super::image_io::{decode_image_bytes, encode_exr, encode_png, PngOptions, ReadOptions};
+use super::image_io::{decode_image_bytes_within, encode_exr, encode_png, PngOptions, ReadOptions};
 use super::{FormatError, HdrOrientation};
 use crate::btf::{Btf, Direction, Sampling};
 use crate::image::Image;
@@ -87,16 +87,35 @@ enum Source {
 }
 
 impl Source {
-    fn bytes(&mut self, index: usize) -> Result<Vec<u8>, FormatError> {
+    /// The bytes of one image, refusing entries longer than `cap`: a zip
+    /// entry's sizes are claims, and a small archive may inflate to
+    /// gigabytes, so at most `cap + 1` bytes are ever read.
+    fn bytes(&mut self, index: usize, name: &str, cap: u64) -> Result<Vec<u8>, FormatError> {
+        let too_long = || {
+            FormatError::invalid(
+                format!("entry {name:?}"),
+                format!("longer than {cap} bytes, more than any image of the budgeted BTF can take"),
+            )
+        };
+        let mut b = Vec::new();
         match self {
             Source::Zip(z) => {
-                let mut e = z.by_index(index).map_err(|e| FormatError::Zip(e.to_string()))?;
-                let mut b = Vec::with_capacity(e.size().min(1 << 28) as usize);
-                e.read_to_end(&mut b).map_err(|e| FormatError::Zip(e.to_string()))?;
-                Ok(b)
+                let e = z.by_index(index).map_err(|e| FormatError::Zip(e.to_string()))?;
+                if e.size() > cap {
+                    return Err(too_long());
+                }
+                b.reserve(e.size() as usize);
+                e.take(cap + 1).read_to_end(&mut b).map_err(|e| FormatError::Zip(e.to_string()))?;
             }
-            Source::Files(p) => super::read_file(&p[index]),
+            Source::Files(p) => {
+                let f = std::fs::File::open(&p[index]).map_err(|e| FormatError::io(&p[index], e))?;
+                f.take(cap + 1).read_to_end(&mut b).map_err(|e| FormatError::io(&p[index], e))?;
+            }
         }
+        if b.len() as u64 > cap {
+            return Err(too_long());
+        }
+        Ok(b)
     }
 }
 
@@ -121,19 +140,28 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
     let vi: BTreeMap<_, usize> = views.directions().iter().enumerate().map(|(i, d)| (key(d), i)).collect();
     let li: BTreeMap<_, usize> = lights.directions().iter().enumerate().map(|(i, d)| (key(d), i)).collect();
     let (nv, nl) = (views.len(), lights.len());
-    let mut slot: Vec<Option<usize>> = vec![None; nv * nl];
+    // image index by row (view * nl + light); a map, not a vector of nv * nl
+    // slots, since a few thousand names with distinct angles would make that
+    // vector gigabytes before the missing combinations are found
+    let mut slot: BTreeMap<usize, usize> = BTreeMap::new();
     for (k, it) in items.iter().enumerate() {
         let r = vi[&key(&it.view)] * nl + li[&key(&it.light)];
-        if let Some(prev) = slot[r] {
+        if let Some(&prev) = slot.get(&r) {
             return Err(FormatError::Duplicate {
                 what: what.into(),
                 first: items[prev].name.clone(),
                 second: it.name.clone(),
             });
         }
-        slot[r] = Some(k);
+        slot.insert(r, k);
     }
-    if let Some(r) = slot.iter().position(Option::is_none) {
+    // rows are 0..nv*nl; the first one absent from the map is missing
+    if let Some(r) = (0..nv * nl)
+        .zip(slot.keys())
+        .find(|(want, &have)| *want != have)
+        .map(|(r, _)| r)
+        .or_else(|| (slot.len() < nv * nl).then_some(slot.len()))
+    {
         let (v, l) = (views.direction(r / nl), lights.direction(r % nl));
         return Err(FormatError::Missing {
             what: what.into(),
@@ -144,27 +172,43 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
         });
     }
     let read = ReadOptions { keep_alpha: false, ..opts.read.clone() };
-    let order: Vec<(usize, usize)> = slot.iter().enumerate().map(|(r, k)| (r, k.unwrap())).collect();
-    let mut btf: Option<Btf> = None;
-    let mut shape = (0, 0, 0);
+    let order: Vec<(usize, usize)> = slot.into_iter().collect();
+    // every image is one (view, light) slice of the BTF, so none may take
+    // more than the budget's share; the first image fixes the shape and the
+    // BTF is allocated (budget checked) before the others are decoded
+    let share = opts.budget_bytes / (nv * nl) as u64;
+    let first = &items[order[0].1];
+    let first_img =
+        decode_image_bytes_within(&src.bytes(first.index, &first.name, share + (1 << 20))?, &first.name, &read, share)
+            .map_err(|e| match e {
+                FormatError::ImageTooLarge { needed, .. } => FormatError::Btf(crate::btf::BtfError::OverBudget {
+                    needed: needed.saturating_mul((nv * nl) as u64),
+                    budget: opts.budget_bytes,
+                }),
+                other => other,
+            })?;
+    let shape = (first_img.width(), first_img.height(), first_img.channels());
+    let mut btf = Btf::zeros(shape.0, shape.1, shape.2, views.clone(), lights.clone(), opts.budget_bytes)?;
+    let image_bytes = (shape.0 * shape.1 * shape.2 * 4) as u64;
+    // an encoded image is never much longer than its f32 samples
+    let cap = image_bytes.saturating_mul(2) + (1 << 20);
+    let mut pending = Some((order[0].0, first_img));
     for batch in order.chunks(BATCH) {
         let raw: Vec<(usize, &Item, Vec<u8>)> = batch
             .iter()
-            .map(|&(r, k)| Ok((r, &items[k], src.bytes(items[k].index)?)))
+            .filter(|&&(r, _)| pending.as_ref().is_none_or(|(p, _)| *p != r))
+            .map(|&(r, k)| Ok((r, &items[k], src.bytes(items[k].index, &items[k].name, cap)?)))
             .collect::<Result<_, FormatError>>()?;
-        let imgs: Vec<(usize, Image)> = raw
+        let mut imgs: Vec<(usize, Image)> = raw
             .par_iter()
-            .map(|(r, it, b)| Ok((*r, decode_image_bytes(b, &it.name, &read)?)))
+            .map(|(r, it, b)| Ok((*r, decode_image_bytes_within(b, &it.name, &read, image_bytes)?)))
             .collect::<Result<_, FormatError>>()?;
-        if btf.is_none() {
-            let f = &imgs[0].1;
-            shape = (f.width(), f.height(), f.channels());
-            btf = Some(Btf::zeros(shape.0, shape.1, shape.2, views.clone(), lights.clone(), opts.budget_bytes)?);
-        }
-        for ((_, img), (_, it, _)) in imgs.iter().zip(&raw) {
+        imgs.extend(pending.take());
+        let names: Vec<&str> = raw.iter().map(|(_, it, _)| it.name.as_str()).chain([first.name.as_str()]).collect();
+        for ((_, img), name) in imgs.iter().zip(&names) {
             if (img.width(), img.height(), img.channels()) != shape {
                 return Err(FormatError::invalid(
-                    format!("{what}: {}", it.name),
+                    format!("{what}: {name}"),
                     format!(
                         "{} x {} x {} differs from the first image's {} x {} x {}",
                         img.width(),
@@ -177,16 +221,15 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
                 ));
             }
         }
-        let b = btf.as_mut().unwrap();
-        let (t, c, a) = (b.texels(), shape.2, nv * nl);
-        b.data_mut().par_chunks_mut(a).enumerate().for_each(|(ct, row)| {
+        let (t, c, a) = (btf.texels(), shape.2, nv * nl);
+        btf.data_mut().par_chunks_mut(a).enumerate().for_each(|(ct, row)| {
             let (ch, j) = (ct / t, ct % t);
             for (r, img) in &imgs {
                 row[*r] = img.data()[j * c + ch];
             }
         });
     }
-    Ok(btf.unwrap())
+    Ok(btf)
 }
 
 fn named_items(names: &[String], what: &str) -> Result<Vec<Item>, FormatError> {

@@ -50,8 +50,15 @@ fn parse_axis(sign_axis: &str, n: &str) -> Option<Axis> {
     (n > 0).then_some(Axis { is_x, plus, n })
 }
 
-/// Decodes a Radiance file into a 3-channel linear RGB image.
+/// Decodes a Radiance file into a 3-channel linear RGB image. Files whose
+/// resolution line claims more than [`super::image_io::MAX_IMAGE_BYTES`] of
+/// f32 samples are refused before decoding.
 pub fn decode_hdr(bytes: &[u8], orientation: HdrOrientation) -> Result<Image, FormatError> {
+    decode_hdr_within(bytes, orientation, super::image_io::MAX_IMAGE_BYTES)
+}
+
+/// [`decode_hdr`] with a limit on the decoded f32 bytes.
+pub(crate) fn decode_hdr_within(bytes: &[u8], orientation: HdrOrientation, limit: u64) -> Result<Image, FormatError> {
     let bad = |r: &str| FormatError::image("Radiance HDR", r);
     if !bytes.starts_with(b"#?") {
         return Err(bad("missing #? signature"));
@@ -75,10 +82,7 @@ pub fn decode_hdr(bytes: &[u8], orientation: HdrOrientation) -> Result<Image, Fo
         .ok_or_else(|| bad(&format!("bad resolution line {line:?}")))?;
     let (major, minor) = axes;
     // a corrupt line must not make the decoder allocate absurd amounts
-    const MAX_PIXELS: usize = 1 << 28;
-    if major.n.saturating_mul(minor.n) > MAX_PIXELS {
-        return Err(bad(&format!("{} x {} pixels is more than this reader accepts", major.n, minor.n)));
-    }
+    super::image_io::check_image_size("Radiance HDR", minor.n as u64, major.n as u64, 3, limit)?;
     let mut fixed = Vec::with_capacity(bytes.len() + 16);
     fixed.extend_from_slice(&bytes[..header_end]);
     fixed.extend_from_slice(format!("-Y {} +X {}\n", major.n, minor.n).as_bytes());

@@ -6,7 +6,7 @@
 //! reads as exactly `k / 65535`), float images are linear. Writers return
 //! bytes so callers can write atomically.
 
-use super::hdr::{decode_hdr, HdrOrientation};
+use super::hdr::{decode_hdr_within, HdrOrientation};
 use super::srgb::{linear_to_srgb, lut8, srgb_to_linear};
 use super::FormatError;
 use crate::image::Image;
@@ -101,14 +101,45 @@ fn names(channels: usize) -> Vec<&'static str> {
     }
 }
 
-/// Decodes image bytes; `what` names the source in errors.
+/// The largest image the readers decode, in bytes of f32 samples (1 GiB:
+/// 8192 x 8192 RGBA). Headers claiming more are refused before anything of
+/// that size is allocated, however short the file; the `image` crate's own
+/// allocation limit is set from it too.
+pub const MAX_IMAGE_BYTES: u64 = 1 << 30;
+
+/// Decodes image bytes; `what` names the source in errors. Images whose f32
+/// samples would exceed [`MAX_IMAGE_BYTES`] are an [`FormatError::ImageTooLarge`].
 pub fn decode_image_bytes(bytes: &[u8], what: &str, opts: &ReadOptions) -> Result<Image, FormatError> {
+    decode_image_bytes_within(bytes, what, opts, MAX_IMAGE_BYTES)
+}
+
+/// Errors unless a `w x h x c` f32 image fits in `limit` bytes.
+pub(crate) fn check_image_size(what: &str, w: u64, h: u64, c: u64, limit: u64) -> Result<(), FormatError> {
+    let needed = w.saturating_mul(h).saturating_mul(c).saturating_mul(4);
+    if needed > limit {
+        return Err(FormatError::ImageTooLarge { what: what.into(), width: w, height: h, channels: c, needed, limit });
+    }
+    Ok(())
+}
+
+/// [`decode_image_bytes`] with a smaller limit on the decoded f32 size (the
+/// archive readers pass what one image of the budgeted BTF may take).
+pub(crate) fn decode_image_bytes_within(
+    bytes: &[u8],
+    what: &str,
+    opts: &ReadOptions,
+    limit: u64,
+) -> Result<Image, FormatError> {
+    let limit = limit.min(MAX_IMAGE_BYTES);
     let img = match ImageKind::sniff(bytes) {
-        Some(ImageKind::Png) => decode_ldr(bytes, image::ImageFormat::Png, what, opts)?,
-        Some(ImageKind::Jpeg) => decode_ldr(bytes, image::ImageFormat::Jpeg, what, opts)?,
-        Some(ImageKind::Exr) => decode_exr(bytes, what, opts)?,
-        Some(ImageKind::Hdr) => decode_hdr(bytes, opts.hdr_orientation).map_err(|e| match e {
+        Some(ImageKind::Png) => decode_ldr(bytes, image::ImageFormat::Png, what, opts, limit)?,
+        Some(ImageKind::Jpeg) => decode_ldr(bytes, image::ImageFormat::Jpeg, what, opts, limit)?,
+        Some(ImageKind::Exr) => decode_exr(bytes, what, opts, limit)?,
+        Some(ImageKind::Hdr) => decode_hdr_within(bytes, opts.hdr_orientation, limit).map_err(|e| match e {
             FormatError::Image { reason, .. } => FormatError::image(what, reason),
+            FormatError::ImageTooLarge { width, height, channels, needed, limit, .. } => {
+                FormatError::ImageTooLarge { what: what.into(), width, height, channels, needed, limit }
+            }
             other => other,
         })?,
         None => return Err(FormatError::image(what, "unknown image format (not PNG, JPEG, EXR or Radiance HDR)")),
@@ -140,9 +171,24 @@ fn apply_policy(mut img: Image, what: &str, policy: NegativePolicy) -> Result<Im
     Ok(img)
 }
 
-fn decode_ldr(bytes: &[u8], fmt: image::ImageFormat, what: &str, opts: &ReadOptions) -> Result<Image, FormatError> {
-    use image::DynamicImage as D;
-    let dynimg = image::load_from_memory_with_format(bytes, fmt).map_err(|e| FormatError::image(what, e))?;
+fn decode_ldr(
+    bytes: &[u8],
+    fmt: image::ImageFormat,
+    what: &str,
+    opts: &ReadOptions,
+    limit: u64,
+) -> Result<Image, FormatError> {
+    use image::{DynamicImage as D, ImageDecoder};
+    let mut reader = image::ImageReader::with_format(Cursor::new(bytes), fmt);
+    // the crate's buffer holds at most 2 bytes per sample, ours 4; `limit`
+    // itself is checked below from the header, with a clearer message
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(MAX_IMAGE_BYTES / 2);
+    reader.limits(limits);
+    let decoder = reader.into_decoder().map_err(|e| FormatError::image(what, e))?;
+    let (w, h) = decoder.dimensions();
+    check_image_size(what, w as u64, h as u64, decoder.color_type().channel_count() as u64, limit)?;
+    let dynimg = D::from_decoder(decoder).map_err(|e| FormatError::image(what, e))?;
     let (w, h) = (dynimg.width() as usize, dynimg.height() as usize);
     let lut = lut8();
     let (channels, alpha, data): (usize, bool, Vec<f32>) = match &dynimg {
@@ -167,11 +213,11 @@ fn decode_ldr(bytes: &[u8], fmt: image::ImageFormat, what: &str, opts: &ReadOpti
         D::ImageLuma16(_) | D::ImageLumaA16(_) | D::ImageRgb16(_) | D::ImageRgba16(_) => {
             let c = dynimg.color().channel_count() as usize;
             let alpha = dynimg.color().has_alpha();
-            let raw: Vec<u16> = match &dynimg {
-                D::ImageLuma16(b) => b.as_raw().clone(),
-                D::ImageLumaA16(b) => b.as_raw().clone(),
-                D::ImageRgb16(b) => b.as_raw().clone(),
-                D::ImageRgba16(b) => b.as_raw().clone(),
+            let raw: &[u16] = match &dynimg {
+                D::ImageLuma16(b) => b.as_raw(),
+                D::ImageLumaA16(b) => b.as_raw(),
+                D::ImageRgb16(b) => b.as_raw(),
+                D::ImageRgba16(b) => b.as_raw(),
                 _ => unreachable!(),
             };
             let data = raw
@@ -200,8 +246,15 @@ fn drop_last(img: &Image) -> Image {
     Image::from_data(img.width(), img.height(), c - 1, data).with_names(names(c - 1))
 }
 
-fn decode_exr(bytes: &[u8], what: &str, opts: &ReadOptions) -> Result<Image, FormatError> {
+fn decode_exr(bytes: &[u8], what: &str, opts: &ReadOptions, limit: u64) -> Result<Image, FormatError> {
     use exr::prelude::*;
+    // the header first: the reader allocates every layer's samples up front
+    let meta =
+        exr::meta::MetaData::read_from_buffered(Cursor::new(bytes), false).map_err(|e| FormatError::image(what, e))?;
+    for h in &meta.headers {
+        let (w, hh, c) = (h.layer_size.width(), h.layer_size.height(), h.channels.list.len());
+        check_image_size(what, w as u64, hh as u64, c as u64, limit)?;
+    }
     let img = read()
         .no_deep_data()
         .largest_resolution_level()

@@ -45,7 +45,7 @@ pub use fmf::{read_fmf, read_fmf_bytes, Fmf};
 pub use hdr::{decode_hdr, HdrOrientation};
 pub use image_io::{
     decode_image_bytes, encode_exr, encode_png, read_image, write_exr, write_png, ImageKind, NegativePolicy,
-    PngOptions, ReadOptions,
+    PngOptions, ReadOptions, MAX_IMAGE_BYTES,
 };
 pub use srgb::{linear_to_srgb, srgb_to_linear};
 
@@ -87,6 +87,10 @@ pub enum FormatError {
     Compression(u8),
     #[error("{what}: {reason}")]
     Invalid { what: String, reason: String },
+    #[error(
+        "image {what}: {width} x {height} x {channels} f32 samples need {needed} bytes, more than the limit of {limit}"
+    )]
+    ImageTooLarge { what: String, width: u64, height: u64, channels: u64, needed: u64, limit: u64 },
     #[error("image {what}: {reason}")]
     Image { what: String, reason: String },
     #[error("zip archive: {0}")]
