@@ -6,11 +6,14 @@
 
 use libfuzzer_sys::fuzz_target;
 use meso_nodes::formats::{read_bdif_bytes, read_dfmf_bytes, read_fmf_bytes};
+use meso_nodes::BtfSource;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(d) = read_dfmf_bytes(data) {
-        // a file that loads must validate and decode
-        let _ = d.validate();
+        // a file that loads must decode: its last texel of the last (view, light)
+        let (v, l) = (d.views().len() - 1, d.lights().len() - 1);
+        let mut out = vec![0f32; d.channels()];
+        d.decode(v, l, d.width() - 1, d.height() - 1, &mut out);
         let _ = d.ranks();
     }
     let _ = read_bdif_bytes(data, 64 << 20);
