@@ -138,7 +138,11 @@ fn bonn_cases() {
     assert_err("DFMF zero width", read_dfmf_bytes(&patched(o.width, 0)).map(|_| ()), &["texture size", "0 x 2"]);
     assert_err("DFMF zero height", read_dfmf_bytes(&patched(o.height, 0)).map(|_| ()), &["texture size", "3 x 0"]);
     // a negative i32 dimension is a u32 near 2^32
-    assert_err("DFMF width -1", read_dfmf_bytes(&patched(o.width, -1i32 as u32)).map(|_| ()), &["S V columns", "8589934590"]);
+    assert_err(
+        "DFMF width -1",
+        read_dfmf_bytes(&patched(o.width, -1i32 as u32)).map(|_| ()),
+        &["S V columns", "8589934590"],
+    );
     assert_err("DFMF 2^31 views", read_dfmf_bytes(&patched(o.view_count, 1 << 31)).map(|_| ()), &["view count"]);
     assert_err("DFMF zero views", read_dfmf_bytes(&patched(o.view_count, 0)).map(|_| ()), &["zero views"]);
     assert_err(

@@ -167,7 +167,8 @@ impl CrackParams {
     pub fn validate(&self) -> Result<(), CrackError> {
         check("width", self.width as f64, self.width >= 1, "1..")?;
         check("height", self.height as f64, self.height >= 1, "1..")?;
-        let texels = self.width as u64 * self.height as u64;
+        // saturating: a recipe may give any usize, and the product must not wrap past the budget
+        let texels = (self.width as u64).saturating_mul(self.height as u64);
         if texels > self.max_texels as u64 {
             return Err(CrackError::Budget {
                 what: "texels (width * height)",
@@ -176,7 +177,7 @@ impl CrackParams {
                 knob: "max_texels",
             });
         }
-        let total: u64 = self.scales.iter().map(|s| s.sites as u64).sum();
+        let total: u64 = self.scales.iter().fold(0u64, |a, s| a.saturating_add(s.sites as u64));
         if total > self.max_sites as u64 {
             return Err(CrackError::Budget {
                 what: "sites",

@@ -1,0 +1,148 @@
+//! Inputs the fuzzers (fuzz/, docs/fuzzing.md) found crashing, and the seed
+//! corpora, replayed through the same calls as the fuzz targets. A crasher
+//! must now be a clear error; a seed must still be read.
+//!
+//! Files live in `tests/fuzz_regressions/<target>/` (crashers) and
+//! `../fuzz/seeds/<target>/` (valid seeds). To add a crasher, copy it from
+//! `fuzz/artifacts/<target>/` into the first directory.
+
+use meso_engine::{recipe, Registry};
+use meso_nodes::formats::{
+    decode_image_bytes, read_angle_archive, read_bdif_bytes, read_dfmf_bytes, read_fmf_bytes, read_image_stack,
+    ArchiveOptions, FormatError, ReadOptions,
+};
+use std::path::{Path, PathBuf};
+
+fn files(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = match std::fs::read_dir(dir) {
+        Ok(rd) => rd.map(|e| e.unwrap().path()).filter(|p| p.is_file()).collect(),
+        Err(_) => Vec::new(),
+    };
+    v.sort();
+    v
+}
+
+fn crashers(target: &str) -> Vec<PathBuf> {
+    files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz_regressions").join(target))
+}
+
+fn seeds(target: &str) -> Vec<PathBuf> {
+    files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/seeds").join(target))
+}
+
+/// The recipe target: load and validate with every node kind registered.
+fn load_recipe(bytes: &[u8]) -> Result<(), String> {
+    let mut reg = Registry::new();
+    meso_nodes::register(&mut reg);
+    let text = std::str::from_utf8(bytes).map_err(|e| e.to_string())?;
+    recipe::load_str(&reg, Path::new("/nonexistent/fuzz/recipe.ron"), text).map(|_| ()).map_err(|e| e.to_string())
+}
+
+#[test]
+fn recipe_crashers_are_errors_and_seeds_load() {
+    let found = crashers("recipe");
+    assert!(!found.is_empty(), "the recipe crashers are missing");
+    for p in found {
+        let msg = load_recipe(&std::fs::read(&p).unwrap()).expect_err(&p.display().to_string());
+        assert!(!msg.is_empty());
+        if p.file_name().unwrap().to_string_lossy().starts_with("crack-width") {
+            // width 377547814851267063 x 256 overflowed the texel count
+            assert!(msg.contains("texels") && msg.contains("max_texels"), "{}: {msg}", p.display());
+        }
+    }
+    for p in seeds("recipe") {
+        load_recipe(&std::fs::read(&p).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    }
+}
+
+/// The btf target: every reader on the same bytes; true if any accepted them.
+fn read_btf(bytes: &[u8]) -> Result<(), Vec<FormatError>> {
+    let errs: Vec<FormatError> = [
+        read_dfmf_bytes(bytes).map(|_| ()),
+        read_bdif_bytes(bytes, 64 << 20).map(|_| ()),
+        read_fmf_bytes(bytes).map(|_| ()),
+    ]
+    .into_iter()
+    .filter_map(Result::err)
+    .collect();
+    if errs.len() == 3 {
+        Err(errs)
+    } else {
+        Ok(())
+    }
+}
+
+#[test]
+fn btf_crashers_are_errors_and_seeds_read() {
+    for p in crashers("btf") {
+        assert!(read_btf(&std::fs::read(&p).unwrap()).is_err(), "{}", p.display());
+    }
+    let s = seeds("btf");
+    assert!(s.len() >= 5, "seeds missing");
+    for p in s {
+        read_btf(&std::fs::read(&p).unwrap()).unwrap_or_else(|e| panic!("{}: {e:?}", p.display()));
+    }
+}
+
+/// The image target: the first byte selects the options (as in fuzz/fuzz_targets/image.rs).
+fn read_image(data: &[u8]) -> Result<(), FormatError> {
+    let (&sel, bytes) = data.split_first().ok_or(FormatError::Unsupported("empty".into()))?;
+    let opts = ReadOptions {
+        srgb_8bit: sel & 1 != 0,
+        srgb_16bit: sel & 2 != 0,
+        keep_alpha: sel & 4 != 0,
+        ..ReadOptions::default()
+    };
+    decode_image_bytes(bytes, "fuzz", &opts).map(|_| ())
+}
+
+#[test]
+fn image_crashers_are_errors_and_seeds_decode() {
+    for p in crashers("image") {
+        assert!(read_image(&std::fs::read(&p).unwrap()).is_err(), "{}", p.display());
+    }
+    for p in seeds("image") {
+        read_image(&std::fs::read(&p).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    }
+}
+
+/// The archive target: selector byte, then a zip (even) or a manifest (odd)
+/// beside the same small images the fuzz target writes.
+fn read_archive(data: &[u8], dir: &Path) -> Result<(), FormatError> {
+    let (&sel, bytes) = data.split_first().ok_or(FormatError::Unsupported("empty".into()))?;
+    let opts = ArchiveOptions { budget_bytes: 64 << 20, ..ArchiveOptions::default() };
+    if sel & 1 == 0 {
+        let path = dir.join("input.zip");
+        std::fs::write(&path, bytes).unwrap();
+        read_angle_archive(&path, &opts).map(|_| ())
+    } else {
+        let path = dir.join("manifest.ron");
+        std::fs::write(&path, bytes).unwrap();
+        read_image_stack(&path, &opts).map(|_| ())
+    }
+}
+
+#[test]
+fn archive_crashers_are_errors_and_seeds_read() {
+    use meso_nodes::formats::{encode_exr, encode_png, PngOptions};
+    use meso_nodes::Image;
+    let d = tempfile::tempdir().unwrap();
+    let one = Image::from_data(1, 1, 3, vec![0.25, 0.5, 0.75]);
+    let two = Image::from_data(2, 1, 3, vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6]);
+    std::fs::write(d.path().join("a.png"), encode_png(&one, &PngOptions::default()).unwrap()).unwrap();
+    std::fs::write(d.path().join("b.png"), encode_png(&one, &PngOptions::linear16()).unwrap()).unwrap();
+    std::fs::write(d.path().join("c.exr"), encode_exr(&one).unwrap()).unwrap();
+    std::fs::write(d.path().join("d.exr"), encode_exr(&two).unwrap()).unwrap();
+    for p in crashers("archive") {
+        assert!(read_archive(&std::fs::read(&p).unwrap(), d.path()).is_err(), "{}", p.display());
+    }
+    for p in seeds("archive") {
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        let r = read_archive(&std::fs::read(&p).unwrap(), d.path());
+        if name.contains("mixed_sizes") {
+            assert!(r.unwrap_err().to_string().contains("differs from the first image"), "{name}");
+        } else {
+            r.unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+    }
+}
