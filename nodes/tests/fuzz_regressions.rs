@@ -1,6 +1,7 @@
 //! Inputs the fuzzers (fuzz/, docs/fuzzing.md) found crashing, and the seed
 //! corpora, replayed through the same calls as the fuzz targets. A crasher
-//! must now be a clear error; a seed must still be read.
+//! must now be a clear error (or, where the input was valid, the right
+//! result); a seed must still be read.
 //!
 //! Files live in `tests/fuzz_regressions/<target>/` (crashers) and
 //! `../fuzz/seeds/<target>/` (valid seeds). To add a crasher, copy it from
@@ -50,8 +51,12 @@ fn recipe_crashers_are_errors_and_seeds_load() {
             assert!(msg.contains("texels") && msg.contains("max_texels"), "{}: {msg}", p.display());
         }
     }
+    // the seeds are valid recipes whose input files do not exist beside the
+    // fuzz target's made-up path: that must be the only complaint
     for p in seeds("recipe") {
-        load_recipe(&std::fs::read(&p).unwrap()).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        if let Err(e) = load_recipe(&std::fs::read(&p).unwrap()) {
+            assert!(e.lines().all(|l| !l.contains("node `") || l.contains("does not exist")), "{}: {e}", p.display());
+        }
     }
 }
 
@@ -108,17 +113,17 @@ fn image_crashers_are_errors_and_seeds_decode() {
 
 /// The archive target: selector byte, then a zip (even) or a manifest (odd)
 /// beside the same small images the fuzz target writes.
-fn read_archive(data: &[u8], dir: &Path) -> Result<(), FormatError> {
+fn read_archive(data: &[u8], dir: &Path) -> Result<meso_nodes::Btf, FormatError> {
     let (&sel, bytes) = data.split_first().ok_or(FormatError::Unsupported("empty".into()))?;
     let opts = ArchiveOptions { budget_bytes: 64 << 20, ..ArchiveOptions::default() };
     if sel & 1 == 0 {
         let path = dir.join("input.zip");
         std::fs::write(&path, bytes).unwrap();
-        read_angle_archive(&path, &opts).map(|_| ())
+        read_angle_archive(&path, &opts)
     } else {
         let path = dir.join("manifest.ron");
         std::fs::write(&path, bytes).unwrap();
-        read_image_stack(&path, &opts).map(|_| ())
+        read_image_stack(&path, &opts)
     }
 }
 
@@ -133,14 +138,24 @@ fn archive_crashers_are_errors_and_seeds_read() {
     std::fs::write(d.path().join("b.png"), encode_png(&one, &PngOptions::linear16()).unwrap()).unwrap();
     std::fs::write(d.path().join("c.exr"), encode_exr(&one).unwrap()).unwrap();
     std::fs::write(d.path().join("d.exr"), encode_exr(&two).unwrap()).unwrap();
-    for p in crashers("archive") {
-        assert!(read_archive(&std::fs::read(&p).unwrap(), d.path()).is_err(), "{}", p.display());
+    let found = crashers("archive");
+    assert!(!found.is_empty(), "the archive crashers are missing");
+    for p in found {
+        let r = read_archive(&std::fs::read(&p).unwrap(), d.path());
+        if p.file_name().unwrap().to_string_lossy().starts_with("negative-zero-phi") {
+            // views (0, -0) and (0, 0) are one direction: a 1 view x 2 light BTF
+            let b = r.unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert_eq!((b.views().len(), b.lights().len()), (1, 2));
+        } else {
+            assert!(r.is_err(), "{}", p.display());
+        }
     }
     for p in seeds("archive") {
         let name = p.file_name().unwrap().to_string_lossy().into_owned();
         let r = read_archive(&std::fs::read(&p).unwrap(), d.path());
         if name.contains("mixed_sizes") {
-            assert!(r.unwrap_err().to_string().contains("differs from the first image"), "{name}");
+            let e = r.unwrap_err().to_string();
+            assert!(e.contains("differs from the first image"), "{name}: {e}");
         } else {
             r.unwrap_or_else(|e| panic!("{name}: {e}"));
         }

@@ -74,10 +74,18 @@ pub(crate) fn parse_name(name: &str) -> Option<Result<Angles, FormatError>> {
 }
 
 /// Directions sorted ring by ring (theta, then phi).
-fn sorted_sampling(name: &str, mut dirs: Vec<Direction>) -> Sampling {
+fn sorted_sampling(name: &str, dirs: Vec<Direction>) -> Sampling {
+    let mut dirs: Vec<Direction> = dirs.iter().map(|d| Direction::new(d.theta_deg + 0.0, d.phi_deg + 0.0)).collect();
     dirs.sort_by(|a, b| a.theta_deg.total_cmp(&b.theta_deg).then(a.phi_deg.total_cmp(&b.phi_deg)));
-    dirs.dedup();
+    dirs.dedup_by_key(|d| angle_key(d));
     Sampling::custom(name, dirs)
+}
+
+/// Exact identity of a direction's angles, with -0 and +0 the same (the
+/// fuzzer found a manifest with `phi_deg: -.0` beside `0.0`, which `==`
+/// merged but bit patterns told apart).
+fn angle_key(d: &Direction) -> (u64, u64) {
+    ((d.theta_deg + 0.0).to_bits(), (d.phi_deg + 0.0).to_bits())
 }
 
 /// Where the image bytes come from.
@@ -134,9 +142,14 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
     if items.is_empty() {
         return Err(FormatError::invalid(what, "no images with angle names"));
     }
+    if let Some(it) = items.iter().find(|it| {
+        ![it.view.theta_deg, it.view.phi_deg, it.light.theta_deg, it.light.phi_deg].iter().all(|a| a.is_finite())
+    }) {
+        return Err(FormatError::invalid(format!("{what}: {}", it.name), "non-finite (NaN or Inf) angle"));
+    }
     let views = sorted_sampling("archive-views", items.iter().map(|i| i.view).collect());
     let lights = sorted_sampling("archive-lights", items.iter().map(|i| i.light).collect());
-    let key = |d: &Direction| (d.theta_deg.to_bits(), d.phi_deg.to_bits());
+    let key = angle_key;
     let vi: BTreeMap<_, usize> = views.directions().iter().enumerate().map(|(i, d)| (key(d), i)).collect();
     let li: BTreeMap<_, usize> = lights.directions().iter().enumerate().map(|(i, d)| (key(d), i)).collect();
     let (nv, nl) = (views.len(), lights.len());
@@ -201,7 +214,20 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
             .collect::<Result<_, FormatError>>()?;
         let mut imgs: Vec<(usize, Image)> = raw
             .par_iter()
-            .map(|(r, it, b)| Ok((*r, decode_image_bytes_within(b, &it.name, &read, image_bytes)?)))
+            .map(|(r, it, b)| {
+                // an image larger than the first cannot belong to the BTF
+                let img = decode_image_bytes_within(b, &it.name, &read, image_bytes).map_err(|e| match e {
+                    FormatError::ImageTooLarge { width, height, channels, .. } => FormatError::invalid(
+                        format!("{what}: {}", it.name),
+                        format!(
+                            "{width} x {height} x {channels} differs from the first image's {} x {} x {}",
+                            shape.0, shape.1, shape.2
+                        ),
+                    ),
+                    other => other,
+                })?;
+                Ok((*r, img))
+            })
             .collect::<Result<_, FormatError>>()?;
         imgs.extend(pending.take());
         let names: Vec<&str> = raw.iter().map(|(_, it, _)| it.name.as_str()).chain([first.name.as_str()]).collect();
