@@ -226,6 +226,6 @@ fn the_assignment_handles_ties_empty_and_rectangular_problems() {
     let a = solve_assignment(&cost, 2, 2).unwrap();
     assert_eq!(a.row_to_col, vec![Some(0), Some(1)]);
     // non-finite costs are an error naming the entry
-    let e = solve_assignment(&[0.0, f64::NAN, 1.0, 2.0], 2, 2).err().expect("NaN cost accepted").to_string();
+    let e = solve_assignment(&[0.0, f64::NAN, 1.0, 2.0], 2, 2).expect_err("NaN cost accepted").to_string();
     assert!(e.contains("assignment cost") && e.contains('1'), "{e}");
 }

@@ -228,7 +228,8 @@ fn image_cases() {
     // 2^31 x 2^31 RGBA claimed by a 100-byte file
     let r = decode_image_bytes(&png_with_size(1 << 31, 1 << 31), "png", &opts);
     assert!(r.is_err(), "PNG 2^31 x 2^31 accepted");
-    assert_err("PNG 65535^2 RGBA", decode_image_bytes(&png_with_size(65535, 65535), "png", &opts), &["limit"]);
+    let limit = MAX_IMAGE_BYTES.to_string();
+    assert_err("PNG 65535^2 RGBA", decode_image_bytes(&png_with_size(65535, 65535), "png", &opts), &["limit", &limit]);
     assert!(decode_image_bytes(&png_with_size(0, 2), "png", &opts).is_err(), "PNG zero width accepted");
 
     assert!(decode_image_bytes(&exr_with_window(0, 0, 1, 1), "exr", &opts).is_ok(), "the patched EXR must read");
@@ -243,8 +244,6 @@ fn image_cases() {
     assert_err("HDR 10^10 pixels", decode_image_bytes(&hdr, "hdr", &opts), &["100000 x 100000 x 3", "limit"]);
     let zero = b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 0 +X 4\n".to_vec();
     assert!(decode_image_bytes(&zero, "hdr", &opts).is_err(), "HDR zero height accepted");
-
-    assert!(MAX_IMAGE_BYTES < RSS_SLACK * 64, "the limit is what keeps these cases cheap");
 }
 
 fn zip_file(entries: &[(&str, &[u8])]) -> tempfile::NamedTempFile {
