@@ -229,3 +229,92 @@ fn the_assignment_handles_ties_empty_and_rectangular_problems() {
     let e = solve_assignment(&[0.0, f64::NAN, 1.0, 2.0], 2, 2).expect_err("NaN cost accepted").to_string();
     assert!(e.contains("assignment cost") && e.contains('1'), "{e}");
 }
+
+fn pattern(w: usize, h: usize, f: impl Fn(usize, usize) -> f32) -> meso::nodes::Image {
+    let mut data = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            data.push(f(x, y));
+        }
+    }
+    meso::nodes::Image::from_data(w, h, 1, data)
+}
+
+#[test]
+fn analogies_with_constant_smaller_larger_or_non_finite_images_are_deterministic_or_clear_errors() {
+    use meso::nodes::analogy::{prepare_source, synthesize, AnalogyError, AnalogyParams};
+    let p = AnalogyParams::default();
+    let a = pattern(24, 24, |x, y| ((x * 7 + y * 13) % 11) as f32 / 10.0);
+    let idx = prepare_source(&a, &a, &p.source).unwrap();
+    let cases = [
+        ("constant target", pattern(16, 16, |_, _| 0.5)),
+        ("smaller target", pattern(9, 7, |x, y| ((x + y) % 3) as f32 / 2.0)),
+        ("larger target", pattern(40, 33, |x, y| ((x * y) % 5) as f32 / 4.0)),
+    ];
+    for (name, b) in &cases {
+        let m1 = synthesize(&idx, b, &p).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let m2 = synthesize(&idx, b, &p).unwrap();
+        assert_eq!(m1, m2, "{name}: not deterministic");
+        assert_eq!((m1.width(), m1.height()), (b.width(), b.height()), "{name}");
+        assert!(m1.coords().iter().all(|&c| (c as usize) < 24 * 24), "{name}: a coordinate outside the source");
+    }
+    let mut nan = pattern(16, 16, |_, _| 0.5);
+    nan.data_mut()[3 * 16 + 5] = f32::NAN;
+    match synthesize(&idx, &nan, &p) {
+        Err(AnalogyError::NonFinite { x: 5, y: 3, .. }) => {}
+        other => panic!("a NaN target must be refused at its texel: {other:?}"),
+    }
+    let mut inf = a.clone();
+    inf.data_mut()[0] = f32::INFINITY;
+    assert!(matches!(prepare_source(&inf, &a, &p.source), Err(AnalogyError::NonFinite { x: 0, y: 0, .. })));
+    let two = meso::nodes::Image::from_data(16, 16, 2, vec![0.5; 512]);
+    assert!(matches!(synthesize(&idx, &two, &p), Err(AnalogyError::Channels { want: 1, got: 2, .. })));
+}
+
+/// Views and lights up to 89 degrees from the normal on a deep, rough height
+/// field: Synth, photometric stereo and grazing renders stay finite and give
+/// the same bytes on a second run.
+#[test]
+fn synth_height_and_render_at_grazing_angles_are_finite_and_deterministic() {
+    use meso::engine::{Engine, Registry, RunOptions};
+    let dir = tempfile::tempdir().unwrap();
+    let gravel = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/data/gravel.png");
+    let recipe = format!(
+        r#"Recipe(version: 2, nodes: {{
+        "hm": LoadImage(path: "{gravel}"),
+        "btf": Synth(heightmap: "hm", width: 12, height: 12, depth: 8.0,
+            brdf: Mix([(1.0, Lambertian(albedo: (0.5, 0.4, 0.3))), (1.0, Ggx(specular: (0.05, 0.05, 0.05), roughness: 0.2))]),
+            views: Rings(rings: 2, max_theta_deg: 89.0), lights: Rings(rings: 3, max_theta_deg: 89.0)),
+        "height": Height(btf: "btf"),
+        "fit": Factorize(btf: "btf", method: Global(rank: Fixed(4)), timing: (samples: 10, images: 1, seed: 0)),
+        "render": Render(btf: "btf", width: 24, height: 24, shape: Sphere,
+            view: (theta_deg: 89.0, phi_deg: 0.0), lights: [(direction: (theta_deg: 89.0, phi_deg: 180.0))]),
+        "save": SaveImage(image: "render", path: "grazing.exr"),
+        "save_h": SaveImage(image: "height.features", path: "height.exr"),
+    }}, outputs: ["save", "save_h", "height.metrics", "fit.metrics"])"#
+    );
+    let path = dir.path().join("grazing.ron");
+    std::fs::write(&path, recipe).unwrap();
+    let mut outputs = Vec::new();
+    for run in 0..2 {
+        let mut reg = Registry::new();
+        meso::nodes::register(&mut reg);
+        let engine = Engine::new(reg);
+        let graph = engine.load(&path).unwrap_or_else(|e| panic!("{e}"));
+        let out = dir.path().join(format!("out{run}"));
+        let r = engine.run(&graph, &RunOptions::new(&out)).unwrap();
+        assert!(!r.failed(), "{:?}", r.nodes.iter().filter_map(|n| n.error.clone()).collect::<Vec<_>>());
+        for n in ["height", "fit"] {
+            let m = r.node(n).unwrap().metrics.clone().unwrap();
+            assert!(m.iter().all(|(k, v)| v.is_finite() || k == "psnr_db"), "{n}: {m:?}");
+        }
+        let mut bytes = Vec::new();
+        for f in ["grazing.exr", "height.exr"] {
+            let img = meso::nodes::formats::read_image(&out.join(f), &Default::default()).unwrap();
+            assert!(img.data().iter().all(|v| v.is_finite()), "{f} has a non-finite value");
+            bytes.push(std::fs::read(out.join(f)).unwrap());
+        }
+        outputs.push(bytes);
+    }
+    assert_eq!(outputs[0], outputs[1], "a second run wrote other bytes");
+}
