@@ -31,30 +31,28 @@ pub fn to_json(e: &Expected) -> String {
     let v: serde_json::Map<String, serde_json::Value> = e
         .iter()
         .map(|(node, m)| {
-            let m: serde_json::Map<String, serde_json::Value> = m
-                .iter()
-                .map(|(k, x)| {
-                    let j = serde_json::Number::from_f64(*x).map(serde_json::Value::Number).unwrap_or_else(|| {
-                        serde_json::Value::String(
-                            if x.is_nan() {
-                                "nan"
-                            } else if *x > 0.0 {
-                                "inf"
-                            } else {
-                                "-inf"
-                            }
-                            .into(),
-                        )
-                    });
-                    (k.clone(), j)
-                })
-                .collect();
+            let m: serde_json::Map<String, serde_json::Value> =
+                m.iter().map(|(k, x)| (k.clone(), json_number(*x))).collect();
             (node.clone(), serde_json::Value::Object(m))
         })
         .collect();
     let mut s = serde_json::to_string_pretty(&serde_json::Value::Object(v)).expect("plain JSON");
     s.push('\n');
     s
+}
+
+/// A JSON number, or for the values JSON lacks the strings "inf", "-inf", "nan".
+pub fn json_number(x: f64) -> serde_json::Value {
+    serde_json::Number::from_f64(x).map(serde_json::Value::Number).unwrap_or_else(|| {
+        let s = if x.is_nan() {
+            "nan"
+        } else if x > 0.0 {
+            "inf"
+        } else {
+            "-inf"
+        };
+        serde_json::Value::String(s.into())
+    })
 }
 
 /// Reads what [`to_json`] writes.

@@ -4,6 +4,7 @@
 //! and aligned text. Exact figures and timings go to separate tables, so that
 //! the exact one is byte-identical from run to run.
 
+use meso_engine::expect::json_number;
 use meso_engine::Metrics;
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -184,10 +185,6 @@ pub fn number(v: f64) -> String {
         let s = format!("{v:?}");
         s.strip_suffix(".0").map(str::to_string).unwrap_or(s)
     }
-}
-
-fn json_number(v: f64) -> serde_json::Value {
-    serde_json::Number::from_f64(v).map(serde_json::Value::Number).unwrap_or_else(|| number(v).into())
 }
 
 fn csv_cell(c: &str) -> String {
