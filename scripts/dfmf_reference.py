@@ -42,11 +42,11 @@ def read(path):
     assert q - p == size, "meta size"
     V = u32(q)
     q += 4
-    views = np.frombuffer(b, "<f4", 2 * V, q).reshape(V, 2)
-    q += 8 * V
-    L = u32(q)
-    lights = np.frombuffer(b, "<f4", 2 * L, q + 4).reshape(L, 2)
-    q += V * (4 + 8 * L)
+    # per view: (theta, phi), its light count L, its light list (section 9: 660 bytes a view for 81 x 81)
+    L = u32(q + 8)
+    views = np.stack([np.frombuffer(b, "<f4", 2, q + v * (12 + 8 * L)) for v in range(V)])
+    lights = np.frombuffer(b, "<f4", 2 * L, q + 12).reshape(L, 2)
+    q += V * (12 + 8 * L)
     W, H = u32(q), u32(q + 4)
     q += 8
     if rflag:
@@ -131,8 +131,8 @@ def f_views(path):
     p = 10
     size = struct.unpack_from("<I", b, p)[0]
     q = p + size
-    V = struct.unpack_from("<I", b, q)[0]
-    return np.frombuffer(b, "<f4", 2 * V, q + 4).reshape(V, 2).astype(np.float64)
+    V, L = struct.unpack_from("<I", b, q)[0], struct.unpack_from("<I", b, q + 12)[0]
+    return np.stack([np.frombuffer(b, "<f4", 2, q + 4 + v * (12 + 8 * L)) for v in range(V)]).astype(np.float64)
 
 
 if __name__ == "__main__":

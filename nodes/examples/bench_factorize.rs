@@ -66,7 +66,11 @@ fn residual(a: &RowMat, u: &RowMat, s: &[f64], w: &RowMat) -> f64 {
 }
 
 fn python(args: &[&str]) -> String {
-    let out = Command::new("python3")
+    python_with("python3", args)
+}
+
+fn python_with(interpreter: &str, args: &[&str]) -> String {
+    let out = Command::new(interpreter)
         .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/compress/bench_peers.py"))
         .args(args)
         .env_remove("OPENBLAS_CORETYPE")
@@ -184,6 +188,7 @@ fn main() {
         let batched = t0.elapsed().as_secs_f64() / (breps * 81) as f64;
         // bytes one image must touch: the spatial factors (f32, K+1 per texel and channel) and the output
         let bytes = (w * h * ch * (k + 1) * 4 + w * h * ch * 4) as f64;
+        let bandwidth = read_bandwidth();
         println!(
             "decode {w}x{h}x{ch}, K={}: single image {:.1} us ({:.2} GB/s of factors), batched {:.1} us per image ({:.1}x)",
             k + 1,
@@ -192,6 +197,14 @@ fn main() {
             batched * 1e6,
             single / batched
         );
+        println!(
+            "memory-bandwidth bound of a single image: {:.1} us ({:.1} MB at {:.1} GB/s read by {threads} threads, measured now); single image at {:.2}x the bound",
+            bytes / bandwidth * 1e6,
+            bytes / 1e6,
+            bandwidth / 1e9,
+            single / (bytes / bandwidth)
+        );
+        dfmf_against_btf_extractor(&f, &dir);
         let mut px = [0f32; 3];
         let mut r = Rng::new(5);
         let picks: Vec<[usize; 4]> = (0..200_000).map(|_| [r.below(81), r.below(81), r.below(w), r.below(h)]).collect();
@@ -206,4 +219,87 @@ fn main() {
             t0.elapsed().as_nanos() as f64 / picks.len() as f64
         );
     }
+}
+
+/// Whole-image decode of the same DFMF file by Meso's reader and by the C++
+/// btf.hh decoder behind btf-extractor (interpreter in MESO_BTFX_PYTHON,
+/// see scripts/compress/bench_peers.py), with a check that both decode the
+/// same image.
+fn dfmf_against_btf_extractor(f: &Factorized, dir: &std::path::Path) {
+    let Some(py) = std::env::var_os("MESO_BTFX_PYTHON") else {
+        println!("DFMF decode vs btf-extractor: skipped (set MESO_BTFX_PYTHON)");
+        return;
+    };
+    let parts = meso_nodes::adapters::io::dfmf_parts(f).expect("a global factorization");
+    let bytes = meso_nodes::formats::encode_dfmf(&parts).unwrap();
+    let path = dir.join("meso_bench_decode.btf");
+    std::fs::write(&path, &bytes).unwrap();
+    let dfmf = meso_nodes::formats::read_dfmf(&path).unwrap();
+    let (w, h, c) = (dfmf.width(), dfmf.height(), dfmf.channels());
+    let images = 200;
+    let mut img = vec![0f32; w * h * c];
+    dfmf.decode_image(0, 0, &mut img);
+    let t0 = Instant::now();
+    for i in 0..images {
+        dfmf.decode_image(i % 81, (i * 13) % 81, &mut img);
+    }
+    let ours = t0.elapsed().as_secs_f64() / images as f64;
+    let first = dir.join("meso_bench_decode.f32");
+    let out = python_with(
+        &py.to_string_lossy(),
+        &["decode", &path.to_string_lossy(), &images.to_string(), &first.to_string_lossy()],
+    );
+    let theirs = field(&out, "seconds");
+    // btf.hh returns rows mirrored and BGR; model 0 (RGB), no clamping
+    let raw = std::fs::read(&first).unwrap();
+    let peer: Vec<f32> = raw.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+    dfmf.decode_image(0, 0, &mut img);
+    let mut worst = 0f32;
+    for y in 0..h {
+        for x in 0..w {
+            for ch in 0..c {
+                let a = img[(y * w + x) * c + ch];
+                let b = peer[((h - 1 - y) * w + x) * c + (c - 1 - ch)];
+                worst = worst.max((a - b).abs() / (1.0 + b.abs()));
+            }
+        }
+    }
+    println!(
+        "DFMF {w}x{h}x{c}, K={:?}, f16 ({} MB): meso {:.2} ms per image, btf-extractor {:.2} ms ({:.1}x faster); max rel diff {worst:.2e}",
+        dfmf.ranks(),
+        bytes.len() / 1_000_000,
+        ours * 1e3,
+        theirs * 1e3,
+        theirs / ours
+    );
+    let _ = std::fs::remove_file(&path);
+    let _ = std::fs::remove_file(&first);
+}
+
+/// Read bandwidth of this machine now: a parallel sum over 256 MB of f32,
+/// best of five, so the decode's bound is measured in the same run.
+fn read_bandwidth() -> f64 {
+    use rayon::prelude::*;
+    let data = vec![1.0f32; 64 << 20];
+    let mut best = f64::INFINITY;
+    let mut sink = 0.0;
+    for _ in 0..5 {
+        let t0 = Instant::now();
+        sink += data
+            .par_chunks(1 << 16)
+            .map(|c| {
+                // eight lanes, so the sum is limited by memory, not by one add chain
+                let mut acc = [0f32; 8];
+                for x in c.chunks_exact(8) {
+                    for (a, v) in acc.iter_mut().zip(x) {
+                        *a += v;
+                    }
+                }
+                acc.iter().sum::<f32>() as f64
+            })
+            .sum::<f64>();
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    assert!(sink > 0.0);
+    (data.len() * 4) as f64 / best
 }

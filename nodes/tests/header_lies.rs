@@ -57,9 +57,10 @@ fn offsets(b: &[u8], sig: usize) -> Offsets {
     let channel_count = xml_len + 4 + le32(b, xml_len) as usize;
     let view_count = sig + meta;
     let v = le32(b, view_count) as usize;
-    let first_light_count = view_count + 4 + 8 * v;
+    // per view: (theta, phi), its light count, its light list
+    let first_light_count = view_count + 4 + 8;
     let l = le32(b, first_light_count) as usize;
-    let width = first_light_count + v * (4 + 8 * l);
+    let width = view_count + 4 + v * (12 + 8 * l);
     Offsets { xml_len, channel_count, view_count, first_light_count, width, height: width + 4, after: width + 8 }
 }
 

@@ -2,6 +2,15 @@
 
   bench_peers.py svd    MATRIX.f32 N M K           scikit-learn randomized_svd
   bench_peers.py tucker TENSOR.f32 D0,D1,D2 R0,R1,R2 SWEEPS   tensorly tucker
+  bench_peers.py decode FILE.btf IMAGES [OUT.f32]   btf-extractor whole-image decode
+
+"decode" needs btf-extractor (the C++ btf.hh decoder behind a Cython
+wrapper), which builds only with numpy < 2 and Cython < 3: install it into its
+own virtualenv and point MESO_BTFX_PYTHON at that interpreter, e.g.
+  python3 -m venv /tmp/btfx && /tmp/btfx/bin/pip install "numpy<2" "cython<3" poetry-core setuptools wheel
+  /tmp/btfx/bin/pip install --no-build-isolation btf-extractor
+It prints "seconds=<per image> images=N" and, with OUT, writes the first
+image (view 0, light 0; rows and channels as btf.hh returns them).
 
 Prints "seconds=... residual=..." (residual: Frobenius norm of the
 reconstruction error, float64). Run with OPENBLAS_CORETYPE unset (the Rust
@@ -44,6 +53,21 @@ def main():
         R = tl.tucker_to_tensor((core, factors))
         res = float(np.sqrt(np.sum((X.astype(np.float64) - R) ** 2)))
         print(f"seconds={secs} residual={res} dtype={core.dtype}")
+    elif what == "decode":
+        import btf_extractor
+        path, images = sys.argv[2], int(sys.argv[3])
+        btf = btf_extractor.Ubo2014(path)
+        lights = sum(1 for a in btf.angles_vs_index_dict.values() if a[1] == 0)
+        views = len(btf.angles_vs_index_dict) // lights
+        picks = [((i * 13) % lights, i % views) for i in range(images)]
+        btf._angleindex_to_image_unsafe(0, 0)  # warm the caches as the Rust side does
+        t0 = time.perf_counter()
+        for light, view in picks:
+            img = btf._angleindex_to_image_unsafe(light, view)
+        secs = (time.perf_counter() - t0) / images
+        if len(sys.argv) > 4:
+            btf._angleindex_to_image_unsafe(0, 0).astype("<f4").tofile(sys.argv[4])
+        print(f"seconds={secs} images={images} shape={img.shape}")
     else:
         raise SystemExit(f"unknown benchmark {what}")
 

@@ -7,6 +7,7 @@
 #![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
 use crate::decorrelate::{ColourModel, ColourTransform};
+use crate::linalg::dot;
 use crate::{BtfSource, Sampling};
 use half::f16;
 use meso_engine::codec::{Reader, Writer};
@@ -115,12 +116,16 @@ impl ChannelBlocks {
         let k = blk.rank;
         let s = &blk.spatial[self.row_local[j] as usize * k..][..k];
         let a = &blk.angular[self.col_local[r] as usize * k..][..k];
-        let mut acc = 0.0f32;
-        // same operations and order as the image path (s * (scale * a))
-        for t in 0..k {
-            acc += s[t] * (blk.scale[t] * a[t]);
+        // same operations and order as the image path (s . (scale * a))
+        let mut g = [0f32; 64];
+        if k <= g.len() {
+            for t in 0..k {
+                g[t] = blk.scale[t] * a[t];
+            }
+            return dot(s, &g[..k]);
         }
-        acc
+        let g: Vec<f32> = (0..k).map(|t| blk.scale[t] * a[t]).collect();
+        dot(s, &g)
     }
     /// Per row cluster, the scaled angular vector of column r.
     fn column_vectors(&self, r: usize) -> Vec<Vec<f32>> {
@@ -173,12 +178,7 @@ impl ChannelTucker {
             let base = s * rv * rl;
             let mut acc = 0.0f32;
             for a in 0..rv {
-                let row = &self.core[base + a * rl..][..rl];
-                let mut t = 0.0f32;
-                for b in 0..rl {
-                    t += row[b] * fl[b];
-                }
-                acc += fv[a] * t;
+                acc += fv[a] * dot(&self.core[base + a * rl..][..rl], fl);
             }
             *o = acc * self.scale;
         }
@@ -190,7 +190,7 @@ impl ChannelTucker {
         if self.dims.len() == 3 {
             let r0 = self.ranks[0];
             let f = &self.factors[0][j * r0..][..r0];
-            f.iter().zip(g).map(|(a, b)| a * b).sum()
+            dot(f, g)
         } else {
             let (r0, r1) = (self.ranks[0], self.ranks[1]);
             let (x, y) = (j % width, j / width);
@@ -198,12 +198,7 @@ impl ChannelTucker {
             let fx = &self.factors[1][x * r1..][..r1];
             let mut acc = 0.0f32;
             for a in 0..r0 {
-                let row = &g[a * r1..][..r1];
-                let mut t = 0.0f32;
-                for b in 0..r1 {
-                    t += row[b] * fx[b];
-                }
-                acc += fy[a] * t;
+                acc += fy[a] * dot(&g[a * r1..][..r1], fx);
             }
             acc
         }
@@ -324,12 +319,7 @@ impl Factorized {
                                 for (c, cb) in chans.iter().enumerate() {
                                     let (b, ref vecs) = colv[c];
                                     let s = cb.spatial_row(j, b);
-                                    let g = &vecs[cb.row_label[j] as usize];
-                                    let mut acc = 0.0f32;
-                                    for t in 0..s.len() {
-                                        acc += s[t] * g[t];
-                                    }
-                                    px[c] = acc;
+                                    px[c] = dot(s, &vecs[cb.row_label[j] as usize]);
                                 }
                                 self.transform.inverse(&mut px);
                                 part[(p * (j1 - j0) + j - j0) * ch..][..ch].copy_from_slice(&px);

@@ -203,7 +203,9 @@ pub(crate) fn write_meta<W: Write>(o: &mut Out<W>, m: &BtfMeta) -> Result<(), Fo
 /// (theta, phi) pairs in radians.
 pub(crate) type Angles = Vec<[f32; 2]>;
 
-/// The direction table (§3.2): the views and the first view's light list.
+/// The direction table (§3.2): per view its two angles, its light count and
+/// its light list (interleaved, as btf.hh reads it); only the first view's
+/// list is kept, the others must have the same length and are skipped.
 pub(crate) fn read_directions<R: Read>(r: &mut Bin<R>) -> Result<(Angles, Angles), FormatError> {
     let v = r.u32("view count")? as u64;
     // each view needs at least its two angles and its light count
@@ -212,12 +214,10 @@ pub(crate) fn read_directions<R: Read>(r: &mut Bin<R>) -> Result<(Angles, Angles
         return Err(FormatError::invalid("direction table", "zero views"));
     }
     let mut views = Vec::with_capacity(v as usize);
-    for _ in 0..v {
-        views.push([r.f32("view theta")?, r.f32("view phi")?]);
-    }
     let mut lights = Vec::new();
     let mut first = 0;
     for i in 0..v as usize {
+        views.push([r.f32("view theta")?, r.f32("view phi")?]);
         let l = r.u32("light count")? as u64;
         r.check_count("light count", l, 8)?;
         if i == 0 {
@@ -244,10 +244,6 @@ pub(crate) fn write_directions<W: Write>(
     lights: &Sampling,
 ) -> Result<(), FormatError> {
     o.count("view count", views.len())?;
-    for d in views.directions() {
-        o.f32(d.theta_deg.to_radians() as f32)?;
-        o.f32(d.phi_deg.to_radians() as f32)?;
-    }
     let light_bytes: Vec<u8> = lights
         .directions()
         .iter()
@@ -257,7 +253,9 @@ pub(crate) fn write_directions<W: Write>(
             t.into_iter().chain(p)
         })
         .collect();
-    for _ in 0..views.len() {
+    for d in views.directions() {
+        o.f32(d.theta_deg.to_radians() as f32)?;
+        o.f32(d.phi_deg.to_radians() as f32)?;
         o.count("light count", lights.len())?;
         o.bytes(&light_bytes)?;
     }

@@ -50,10 +50,16 @@ fn worked_example_has_the_documented_size_and_offsets() {
     assert_eq!(bytes[53833], 2);
     assert_eq!((u32_at(53834), u32_at(53838), u32_at(53842)), (4, 6561, 192));
     assert_eq!(bytes[107878], 2);
-    // angle table in radians, view 2 is (15 deg, 60 deg)
+    // angle table in radians, 660 bytes per view: (theta, phi), L = 81, the light list;
+    // view 2 is (15 deg, 60 deg), and so is light 2 of every view's list
     let f32_at = |o: usize| f32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
-    assert_eq!(f32_at(305 + 16), 15f64.to_radians() as f32);
-    assert_eq!(f32_at(305 + 20), 60f64.to_radians() as f32);
+    for v in [0, 2, 80] {
+        assert_eq!(u32_at(305 + 660 * v + 8), 81, "light count of view {v}");
+    }
+    assert_eq!(f32_at(305 + 660 * 2), 15f64.to_radians() as f32);
+    assert_eq!(f32_at(305 + 660 * 2 + 4), 60f64.to_radians() as f32);
+    assert_eq!(f32_at(305 + 660 * 7 + 12 + 16), 15f64.to_radians() as f32);
+    assert_eq!(f32_at(305 + 660 * 7 + 12 + 20), 60f64.to_radians() as f32);
     let back = read_dfmf_bytes(&bytes).unwrap();
     assert_eq!(back.views(), &Sampling::bonn81());
     assert_eq!(back.views().name, "bonn81");
@@ -278,9 +284,8 @@ fn corrupt_and_truncated_dfmf_files_are_errors_not_panics() {
     let mut b = bytes.clone();
     b[301..305].copy_from_slice(&u32::MAX.to_le_bytes()); // absurd view count
     assert!(matches!(read_dfmf_bytes(&b), Err(FormatError::TooLarge { count: 4294967295, .. })));
-    // a second view with a different light count
-    let l0 = 305 + 7 * 8;
-    let second = l0 + 4 + 7 * 8;
+    // a second view with a different light count (each view: 8 bytes of angles, L, 7 lights)
+    let second = 305 + (12 + 7 * 8) + 8;
     let mut b = bytes.clone();
     assert_eq!(u32::from_le_bytes(b[second..second + 4].try_into().unwrap()), 7);
     b[second] = 6;

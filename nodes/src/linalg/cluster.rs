@@ -9,8 +9,10 @@
 //! in row order.
 #![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
-use super::{exact_svd, truncated_svd, LinalgError, RowMat, Solver};
+use super::{truncated_svd, LinalgError, RowMat, Solver, CHUNK_ROWS};
 use crate::rng::Rng;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 /// Result of a clustering: one label per row and the number of clusters
@@ -195,8 +197,8 @@ pub fn fit_subspace(a: &RowMat, rows: &[usize], rank: usize, seed: u64) -> Resul
             *o = x - m;
         }
     }
-    let t = if rows.len().min(d) <= 512 { exact_svd(&c, rank)? } else { truncated_svd(&c, rank, Solver::Auto, seed)? };
-    Ok(Subspace { mean, basis: t.w })
+    let basis = truncated_svd(&c, rank, Solver::Auto, seed)?.w;
+    Ok(Subspace { mean, basis })
 }
 
 /// Squared error of reconstructing `x` from `s`: |x - m|^2 - |W^T (x - m)|^2.
@@ -211,6 +213,41 @@ pub fn subspace_error(x: &[f32], s: &Subspace) -> f64 {
     (total - proj).max(0.0)
 }
 
+/// [`subspace_error`] of every row of `a`, the projections as one product
+/// per fixed chunk of rows (centred in f32, projected by an f32 product,
+/// squared and summed in f64).
+pub fn subspace_errors(a: &RowMat, s: &Subspace) -> Vec<f64> {
+    let (d, r) = (a.cols, s.basis.cols);
+    let mut out = vec![0f64; a.rows];
+    out.par_chunks_mut(CHUNK_ROWS).enumerate().for_each(|(ci, errs)| {
+        let r0 = ci * CHUNK_ROWS;
+        let rows = errs.len();
+        let mut c = vec![0f32; rows * d];
+        for (i, row) in c.chunks_exact_mut(d).enumerate() {
+            for ((o, x), m) in row.iter_mut().zip(a.row(r0 + i)).zip(&s.mean) {
+                *o = x - m;
+            }
+        }
+        let mut p = vec![0f32; rows * r];
+        if r > 0 {
+            matmul(
+                MatMut::from_row_major_slice_mut(&mut p, rows, r),
+                Accum::Replace,
+                MatRef::from_row_major_slice(&c, rows, d),
+                s.basis.view(),
+                1.0f32,
+                Par::Seq,
+            );
+        }
+        for (i, e) in errs.iter_mut().enumerate() {
+            let total: f64 = c[i * d..(i + 1) * d].iter().map(|v| (*v as f64) * (*v as f64)).sum();
+            let proj: f64 = p[i * r..(i + 1) * r].iter().map(|v| (*v as f64) * (*v as f64)).sum();
+            *e = (total - proj).max(0.0);
+        }
+    });
+    out
+}
+
 /// Local PCA (Kambhatla and Leen 1997): starts from k-means, then
 /// `iterations` Lloyd steps that fit a mean plus rank-`rank` subspace per
 /// cluster and move each row to the cluster that reconstructs it best.
@@ -218,22 +255,18 @@ pub fn local_pca(a: &RowMat, k: usize, rank: usize, iterations: usize, seed: u64
     let mut cl = kmeans(a, k, 10, seed);
     for it in 0..iterations {
         let spaces = fit_all(a, &cl, rank, seed.wrapping_add(it as u64))?;
-        let (labels, errors): (Vec<u32>, Vec<f64>) = (0..a.rows)
-            .into_par_iter()
-            .map(|i| {
-                let mut bi = 0;
-                let mut bd = f64::INFINITY;
-                for (c, s) in spaces.iter().enumerate() {
-                    let d = subspace_error(a.row(i), s);
-                    if d < bd {
-                        bd = d;
-                        bi = c;
-                    }
+        let per_cluster: Vec<Vec<f64>> = spaces.iter().map(|s| subspace_errors(a, s)).collect();
+        let mut labels = vec![0u32; a.rows];
+        let mut errors = vec![f64::INFINITY; a.rows];
+        // lowest cluster index on ties
+        for (c, errs) in per_cluster.iter().enumerate() {
+            for i in 0..a.rows {
+                if errs[i] < errors[i] {
+                    errors[i] = errs[i];
+                    labels[i] = c as u32;
                 }
-                (bi as u32, bd)
-            })
-            .unzip();
-        let mut labels = labels;
+            }
+        }
         reseed_empty(&mut labels, &errors, cl.clusters);
         let changed = labels != cl.labels;
         cl.labels = labels;
@@ -276,6 +309,60 @@ mod tests {
             }
         }
         a
+    }
+
+    /// Rows with a decaying spectrum plus a rank-deficient tail.
+    fn spectrum(n: usize, d: usize, seed: u64) -> RowMat {
+        let mut r = Rng::new(seed);
+        let basis: Vec<Vec<f64>> = (0..6).map(|_| (0..d).map(|_| r.normal()).collect()).collect();
+        let mut a = RowMat::zeros(n, d);
+        for i in 0..n {
+            let coef: Vec<f64> = (0..6).map(|t| r.normal() * 0.5f64.powi(t as i32)).collect();
+            for j in 0..d {
+                a.data[i * d + j] = (1.0 + (0..6).map(|t| coef[t] * basis[t][j]).sum::<f64>()) as f32;
+            }
+        }
+        a
+    }
+
+    #[test]
+    fn cluster_subspace_spans_the_exact_svd_subspace_for_wide_and_tall_clusters() {
+        for (n, d) in [(40, 90), (90, 40)] {
+            let a = spectrum(n, d, 5);
+            let rows: Vec<usize> = (0..n).collect();
+            let s = fit_subspace(&a, &rows, 4, 1).unwrap();
+            let mut c = a.clone();
+            for i in 0..n {
+                for (o, m) in c.row_mut(i).iter_mut().zip(&s.mean) {
+                    *o -= m;
+                }
+            }
+            let exact = super::super::exact_svd(&c, 4).unwrap().w;
+            assert_eq!(s.basis.cols, 4);
+            for i in 0..d {
+                for j in 0..d {
+                    let p =
+                        |m: &RowMat| (0..4).map(|t| m.data[i * 4 + t] as f64 * m.data[j * 4 + t] as f64).sum::<f64>();
+                    assert!((p(&s.basis) - p(&exact)).abs() < 1e-4, "{n}x{d}: projectors differ at ({i},{j})");
+                }
+            }
+        }
+        // an exactly rank-1 cluster keeps one direction, not four
+        let one =
+            RowMat::from_data(3, 5, vec![1.0, 2.0, 3.0, 4.0, 5.0, 2.0, 4.0, 6.0, 8.0, 10.0, 3.0, 6.0, 9.0, 12.0, 15.0]);
+        assert_eq!(fit_subspace(&one, &[0, 1, 2], 4, 1).unwrap().basis.cols, 1);
+    }
+
+    #[test]
+    fn batched_subspace_errors_equal_the_per_row_errors() {
+        let a = spectrum(300, 50, 9);
+        let rows: Vec<usize> = (0..300).step_by(3).collect();
+        let s = fit_subspace(&a, &rows, 3, 2).unwrap();
+        let batch = subspace_errors(&a, &s);
+        for i in 0..300 {
+            let e = subspace_error(a.row(i), &s);
+            assert!((batch[i] - e).abs() <= 1e-4 * (1.0 + e), "row {i}: {} vs {e}", batch[i]);
+        }
     }
 
     #[test]

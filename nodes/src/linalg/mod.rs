@@ -8,7 +8,12 @@
 //! same chunk, and reductions across chunks combine in chunk order.
 
 pub mod cluster;
+mod dot;
+mod gram;
 pub mod tucker;
+
+pub use dot::dot;
+pub use gram::gram_svd;
 
 use crate::rng::Rng;
 use faer::diag::Diag;
@@ -220,8 +225,9 @@ fn take_cols(m: &RowMat, k: usize) -> RowMat {
 /// Which algorithm computes a truncated SVD.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Solver {
-    /// Exact for small matrices (min side <= 512 or rank near the min side),
-    /// randomized otherwise.
+    /// Exact for small matrices: through the Gram matrix when the short
+    /// side is at most [`GRAM_MAX_SIDE`], by full SVD when the rank is near
+    /// the short side; randomized otherwise.
     #[default]
     Auto,
     /// Full SVD in f64, then truncated. O(n m min(n, m)).
@@ -240,6 +246,9 @@ pub enum Solver {
 /// data cannot resolve them (they are rounding noise of exact low rank).
 pub const RANK_CUTOFF: f64 = 1e-6;
 
+/// `Solver::Auto` takes [`gram_svd`] when the short side is at most this.
+pub const GRAM_MAX_SIDE: usize = 1024;
+
 /// Default randomized settings: enough for the 1%-of-optimal error bound on
 /// BTF matrices, whose spectra decay quickly.
 pub const DEFAULT_OVERSAMPLE: usize = 10;
@@ -255,7 +264,8 @@ pub fn truncated_svd(a: &RowMat, k: usize, solver: Solver, seed: u64) -> Result<
         return Ok(Truncated { u: RowMat::zeros(a.rows, 0), s: vec![], w: RowMat::zeros(a.cols, 0) });
     }
     let solver = match solver {
-        Solver::Auto if min <= 512 || k + DEFAULT_OVERSAMPLE >= min / 2 => Solver::Exact,
+        Solver::Auto if min <= GRAM_MAX_SIDE => return gram_svd(a, k),
+        Solver::Auto if k + DEFAULT_OVERSAMPLE >= min / 2 => Solver::Exact,
         Solver::Auto => Solver::Randomized { oversample: DEFAULT_OVERSAMPLE, power_iters: DEFAULT_POWER_ITERS },
         s => s,
     };

@@ -9,8 +9,9 @@
 //! do not depend on the thread count.
 #![allow(clippy::needless_range_loop)] // index arithmetic over several arrays at once
 
-use super::{truncated_svd, LinalgError, RowMat, Solver};
+use super::{sym_eigen, truncated_svd, LinalgError, RowMat, Solver};
 use faer::linalg::matmul::matmul;
+use faer::Mat;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
@@ -82,6 +83,76 @@ pub fn unfold(x: &[f32], dims: &[usize], k: usize) -> RowMat {
     out
 }
 
+/// Mode slices summed per parallel chunk of the Gram matrix. Fixed, so the
+/// summation order (and the result) does not depend on the thread count.
+const GRAM_SLICES: usize = 16;
+/// Columns per chunk when the mode is the first one (a single slice).
+const GRAM_COLS: usize = 4096;
+
+/// Leading `r` left singular vectors of the mode-`k` unfolding of `y`,
+/// without forming the unfolding. A short mode (the angular ones: 81 or 151
+/// directions against millions of columns) takes the eigenvectors of its
+/// `d x d` Gram matrix, accumulated in f64 from f32 products of fixed
+/// slices; a long mode (texels) takes a randomized SVD of the unfolding.
+fn mode_leading_vectors(y: &[f32], dims: &[usize], k: usize, r: usize, seed: u64) -> Result<RowMat, LinalgError> {
+    let d = dims[k];
+    let rest = y.len() / d.max(1);
+    if d > 1024 || d * 8 > rest {
+        return leading_vectors(&unfold(y, dims, k), r, seed);
+    }
+    let (_, vecs) = sym_eigen(mode_gram(y, dims, k).as_ref())?;
+    let mut u = RowMat::zeros(d, r);
+    for i in 0..d {
+        for j in 0..r {
+            u.data[i * r + j] = vecs[(i, j)] as f32;
+        }
+    }
+    Ok(u)
+}
+
+/// `X_(k) X_(k)^T` of the mode-`k` unfolding, summed over the slices
+/// `y[a, :, :]` (each a `d x b` row-major matrix).
+fn mode_gram(y: &[f32], dims: &[usize], k: usize) -> Mat<f64> {
+    let a: usize = dims[..k].iter().product();
+    let b: usize = dims[k + 1..].iter().product();
+    let d = dims[k];
+    let gram_of = |g: &mut [f32], slice: &[f32], cols: usize, stride: usize| {
+        let m = MatRef::from_row_major_slice_with_stride(slice, d, cols, stride);
+        matmul(MatMut::from_row_major_slice_mut(g, d, d), Accum::Add, m, m.transpose(), 1.0f32, Par::Seq);
+    };
+    let parts: Vec<Vec<f32>> = if a > 1 {
+        y.par_chunks(GRAM_SLICES * d * b)
+            .map(|chunk| {
+                let mut g = vec![0f32; d * d];
+                for slice in chunk.chunks_exact(d * b) {
+                    gram_of(&mut g, slice, b, b);
+                }
+                g
+            })
+            .collect()
+    } else {
+        (0..b.div_ceil(GRAM_COLS))
+            .into_par_iter()
+            .map(|c| {
+                let (c0, cw) = (c * GRAM_COLS, GRAM_COLS.min(b - c * GRAM_COLS));
+                let mut g = vec![0f32; d * d];
+                gram_of(&mut g, &y[c0..], cw, b);
+                g
+            })
+            .collect()
+    };
+    let mut g = Mat::<f64>::zeros(d, d);
+    for part in &parts {
+        for i in 0..d {
+            for j in 0..d {
+                g[(i, j)] += part[i * d + j] as f64;
+            }
+        }
+    }
+    // exactly symmetric for the eigensolver
+    Mat::from_fn(d, d, |i, j| 0.5 * (g[(i, j)] + g[(j, i)]))
+}
+
 fn leading_vectors(y: &RowMat, r: usize, seed: u64) -> Result<RowMat, LinalgError> {
     let t = truncated_svd(y, r, Solver::Auto, seed)?;
     // Rank-deficient unfoldings give fewer vectors: complete the basis with
@@ -145,15 +216,14 @@ pub fn tucker_als(
     let ranks: Vec<usize> = ranks.iter().zip(dims).map(|(r, d)| (*r).clamp(1, *d)).collect();
     let mut factors = Vec::with_capacity(dims.len());
     for k in 0..dims.len() {
-        factors.push(leading_vectors(&unfold(x, dims, k), ranks[k], seed.wrapping_add(k as u64))?);
+        factors.push(mode_leading_vectors(x, dims, k, ranks[k], seed.wrapping_add(k as u64))?);
     }
     let mut fit = 0.0;
     let mut done = 0;
     for it in 0..iterations {
         for k in 0..dims.len() {
             let (y, yd) = project_except(x, dims, &factors, Some(k));
-            factors[k] =
-                leading_vectors(&unfold(&y, &yd, k), ranks[k], seed.wrapping_add((it * dims.len() + k) as u64))?;
+            factors[k] = mode_leading_vectors(&y, &yd, k, ranks[k], seed.wrapping_add((it * dims.len() + k) as u64))?;
         }
         done = it + 1;
         let (g, _) = project_except(x, dims, &factors, None);
@@ -219,6 +289,37 @@ mod tests {
         let err: f64 = x.iter().zip(&y).map(|(a, b)| (*a as f64 - *b as f64).powi(2)).sum::<f64>().sqrt();
         let norm: f64 = x.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
         assert!(err < 1e-5 * norm, "{err} vs {norm}");
+    }
+
+    #[test]
+    fn gram_eigenvectors_span_the_leading_subspace_of_the_unfolding() {
+        let mut r = Rng::new(3);
+        let dims = [7, 5, 300];
+        let x: Vec<f32> = (0..dims.iter().product::<usize>())
+            .map(|i| r.normal() as f32 * (1.0 + (i % 5) as f32) + ((i / 300) % 5) as f32)
+            .collect();
+        for (k, rank) in [(1, 2), (0, 3)] {
+            let u = unfold(&x, &dims, k);
+            let gram = mode_gram(&x, &dims, k);
+            // the Gram matrix is X_(k) X_(k)^T
+            for i in 0..dims[k] {
+                for j in 0..dims[k] {
+                    let e: f64 = (0..u.cols).map(|c| u.row(i)[c] as f64 * u.row(j)[c] as f64).sum();
+                    assert!((gram[(i, j)] - e).abs() <= 1e-4 * e.abs().max(1.0), "mode {k} ({i},{j})");
+                }
+            }
+            // both bases span the same leading subspace: equal projectors
+            let a = mode_leading_vectors(&x, &dims, k, rank, 1).unwrap();
+            let b = leading_vectors(&u, rank, 1).unwrap();
+            let proj = |m: &RowMat, i: usize, j: usize| -> f64 {
+                (0..rank).map(|c| m.data[i * rank + c] as f64 * m.data[j * rank + c] as f64).sum()
+            };
+            for i in 0..dims[k] {
+                for j in 0..dims[k] {
+                    assert!((proj(&a, i, j) - proj(&b, i, j)).abs() < 1e-3, "mode {k}: projectors differ at ({i},{j})");
+                }
+            }
+        }
     }
 
     #[test]
