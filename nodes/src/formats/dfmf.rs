@@ -12,6 +12,7 @@
 
 use super::bin::{Bin, Out};
 use super::bonn::{self, BtfMeta, Signature};
+use super::panels::{self, Panels, LANES};
 use super::FormatError;
 use crate::btf::{BtfSource, Sampling};
 use half::f16;
@@ -382,6 +383,8 @@ pub struct Dfmf {
     parts: DfmfParts,
     /// cos(theta) per light, for the cosine flag.
     light_cos: Vec<f32>,
+    /// Per channel, the spatial factor in decode panels (f16 and f32 channels).
+    panels: Vec<Option<Panels>>,
 }
 
 impl Dfmf {
@@ -398,7 +401,15 @@ impl Dfmf {
         // f16 rounding can overflow to infinity
         parts.validate()?;
         let light_cos = bonn::light_cosines(&parts.lights);
-        Ok(Self { parts, light_cos })
+        let panels = parts
+            .channels
+            .iter()
+            .map(|ch| match &ch.sv {
+                Factors::F32(sv) => Some(Panels::new(sv, ch.k, ch.scalar == Scalar::F16)),
+                Factors::F64(_) => None,
+            })
+            .collect();
+        Ok(Self { parts, light_cos, panels })
     }
 
     pub fn parts(&self) -> &DfmfParts {
@@ -423,15 +434,39 @@ impl Dfmf {
         self.parts.channels.iter().map(|ch| (r + c + 1) * ch.k as u64 * ch.scalar.size() as u64).sum()
     }
 
-    /// Stored channel values `d_c` of texel `j` under angular row `r`.
-    fn stored(&self, r: usize, j: usize, d: &mut [f64], urow: &mut Vec<f64>) {
-        for (ch, dc) in self.parts.channels.iter().zip(d.iter_mut()) {
-            urow.clear();
-            urow.extend((0..ch.k).map(|k| ch.u.get(r * ch.k + k)));
-            *dc = ch.sv.dot(j * ch.k, urow);
+    /// Per channel, the U row of angular row `r` (in f64 and in f32).
+    fn u_rows(&self, r: usize) -> Vec<URow> {
+        self.parts
+            .channels
+            .iter()
+            .map(|ch| {
+                let wide: Vec<f64> = (0..ch.k).map(|k| ch.u.get(r * ch.k + k)).collect();
+                let narrow = wide.iter().map(|&x| x as f32).collect();
+                URow { wide, narrow }
+            })
+            .collect()
+    }
+}
+
+/// One channel's U row: f16 and f32 factors (held as f32) are summed in
+/// f32, as btf.hh does; f64 factors in f64.
+struct URow {
+    wide: Vec<f64>,
+    narrow: Vec<f32>,
+}
+
+impl URow {
+    /// `d_c` of texel `j`.
+    #[inline]
+    fn texel(&self, ch: &DfmfChannel, j: usize) -> f64 {
+        match &ch.sv {
+            Factors::F32(v) => panels::texel(&v[j * ch.k..(j + 1) * ch.k], &self.narrow) as f64,
+            Factors::F64(_) => ch.sv.dot(j * ch.k, &self.wide),
         }
     }
+}
 
+impl Dfmf {
     fn finish(&self, l: usize, d: &mut [f64], out: &mut [f32]) {
         let p = &self.parts;
         p.color_model.apply(&p.color_mean, &p.color_matrix, d);
@@ -460,32 +495,48 @@ impl BtfSource for Dfmf {
     }
 
     /// `d_c = sum_k U_c[v L + l][k] SV_c[y W + x][k]` (§4.2), then the colour
-    /// model and the cosine flag; sums in f64.
+    /// model and the cosine flag; sums in f32 lanes for f16/f32 factors (as
+    /// btf.hh), in f64 for f64 factors.
     fn decode(&self, v: usize, l: usize, x: usize, y: usize, out: &mut [f32]) {
         let c = self.channels();
-        let mut d = vec![0.0; c];
-        let mut urow = Vec::new();
-        self.stored(v * self.parts.lights.len() + l, y * self.parts.width + x, &mut d, &mut urow);
+        let j = y * self.parts.width + x;
+        let urows = self.u_rows(v * self.parts.lights.len() + l);
+        let mut d: Vec<f64> = self.parts.channels.iter().zip(&urows).map(|(ch, u)| u.texel(ch, j)).collect();
         self.finish(l, &mut d, &mut out[..c]);
     }
 
-    /// One K-long dot product per texel and channel, rows in parallel; each
-    /// pixel is computed independently, so the result does not depend on the
-    /// thread count.
+    /// A matrix-vector product per channel over panels of 16 texels
+    /// ([`panels`]), fixed groups of panels in parallel; every texel is
+    /// computed on its own, so the result does not depend on the thread
+    /// count, and equals [`BtfSource::decode`] bit for bit.
     fn decode_image(&self, v: usize, l: usize, out: &mut [f32]) {
-        let (w, c) = (self.parts.width, self.channels());
-        assert_eq!(out.len(), w * self.parts.height * c, "decode_image output length");
-        let r = v * self.parts.lights.len() + l;
-        let urows: Vec<Vec<f64>> =
-            self.parts.channels.iter().map(|ch| (0..ch.k).map(|k| ch.u.get(r * ch.k + k)).collect()).collect();
-        out.par_chunks_mut(w * c).enumerate().for_each(|(y, row)| {
+        let (texels, c) = (self.parts.width * self.parts.height, self.channels());
+        assert_eq!(out.len(), texels * c, "decode_image output length");
+        let urows = self.u_rows(v * self.parts.lights.len() + l);
+        const GROUP: usize = 64 * LANES;
+        out.par_chunks_mut(GROUP * c).enumerate().for_each(|(g, chunk)| {
+            let j0 = g * GROUP;
+            let n = chunk.len() / c;
+            let mut vals = vec![[0f32; LANES]; c];
+            let mut scratch = Vec::new();
             let mut d = vec![0.0; c];
-            for x in 0..w {
-                let j = y * w + x;
-                for ((ch, u), dc) in self.parts.channels.iter().zip(&urows).zip(d.iter_mut()) {
-                    *dc = ch.sv.dot(j * ch.k, u);
+            for p0 in (0..n).step_by(LANES) {
+                let panel = (j0 + p0) / LANES;
+                for ((pn, u), vc) in self.panels.iter().zip(&urows).zip(vals.iter_mut()) {
+                    if let Some(pn) = pn {
+                        pn.panel(panel, &u.narrow, &mut scratch, vc);
+                    }
                 }
-                self.finish(l, &mut d, &mut row[x * c..(x + 1) * c]);
+                for lane in 0..LANES.min(n - p0) {
+                    for (ci, dc) in d.iter_mut().enumerate() {
+                        *dc = match &self.panels[ci] {
+                            Some(_) => vals[ci][lane] as f64,
+                            None => urows[ci].texel(&self.parts.channels[ci], j0 + p0 + lane),
+                        };
+                    }
+                    let x = (p0 + lane) * c;
+                    self.finish(l, &mut d, &mut chunk[x..x + c]);
+                }
             }
         });
     }

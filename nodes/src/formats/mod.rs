@@ -29,6 +29,7 @@ mod dfmf;
 mod fmf;
 mod hdr;
 mod image_io;
+mod panels;
 mod srgb;
 
 pub use archive::{

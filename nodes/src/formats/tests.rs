@@ -839,7 +839,7 @@ fn dfmf_fixtures_match_the_numpy_reference_decoder() {
                 worst = worst.max((a - b).abs() / (1.0 + b.abs()));
             }
         }
-        // both sum exact f16 products in double precision; only the final f32 rounding differs
+        // the reference sums in f64, Meso in eight f32 lanes (as btf.hh sums f16 factors in f32)
         assert!(worst < 1e-6, "{name}: relative difference {worst}");
     }
 }
