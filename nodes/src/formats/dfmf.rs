@@ -527,6 +527,7 @@ impl BtfSource for Dfmf {
                         pn.panel(panel, &u.narrow, &mut scratch, vc);
                     }
                 }
+                #[allow(clippy::needless_range_loop)] // one lane across several per-channel arrays
                 for lane in 0..LANES.min(n - p0) {
                     for (ci, dc) in d.iter_mut().enumerate() {
                         *dc = match &self.panels[ci] {

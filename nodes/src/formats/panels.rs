@@ -25,7 +25,7 @@ pub(crate) struct Panels {
 impl Panels {
     /// From `sv` (texels x k, row-major); `half` when the values are f16.
     pub(crate) fn new(sv: &[f32], k: usize, half: bool) -> Self {
-        let texels = if k == 0 { 0 } else { sv.len() / k };
+        let texels = sv.len().checked_div(k).unwrap_or(0);
         let n = texels.div_ceil(LANES) * LANES * k;
         let mut floats = vec![0f32; n];
         for j in 0..texels {

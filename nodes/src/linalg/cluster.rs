@@ -317,7 +317,7 @@ mod tests {
         let basis: Vec<Vec<f64>> = (0..6).map(|_| (0..d).map(|_| r.normal()).collect()).collect();
         let mut a = RowMat::zeros(n, d);
         for i in 0..n {
-            let coef: Vec<f64> = (0..6).map(|t| r.normal() * 0.5f64.powi(t as i32)).collect();
+            let coef: Vec<f64> = (0..6).map(|t| r.normal() * 0.5f64.powi(t)).collect();
             for j in 0..d {
                 a.data[i * d + j] = (1.0 + (0..6).map(|t| coef[t] * basis[t][j]).sum::<f64>()) as f32;
             }
