@@ -3,54 +3,14 @@
 //! diagnostics with line:column, graph/check/nodes/inspect, cache commands,
 //! concurrent runs, a killed run, and watch mode.
 
+mod common;
+
+use common::{fnv, meso, Dir, RECIPE};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-
-fn meso() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_meso"))
-}
-
-struct Dir {
-    dir: tempfile::TempDir,
-}
-
-impl Dir {
-    fn new() -> Self {
-        let d = Self { dir: tempfile::tempdir().unwrap() };
-        d.png("in.png", 8, 4, 0);
-        d.write("r.ron", RECIPE);
-        d
-    }
-    fn path(&self, p: &str) -> PathBuf {
-        self.dir.path().join(p)
-    }
-    fn write(&self, p: &str, text: &str) {
-        std::fs::write(self.path(p), text).unwrap();
-    }
-    /// An RGB PNG whose pixel values depend on `seed`.
-    fn png(&self, p: &str, w: u32, h: u32, seed: u8) {
-        let img = image::RgbImage::from_fn(w, h, |x, y| {
-            image::Rgb([(x * 30) as u8 ^ seed, (y * 60) as u8, seed.wrapping_mul(7).wrapping_add(x as u8)])
-        });
-        img.save(self.path(p)).unwrap();
-    }
-    fn run(&self, args: &[&str]) -> Output {
-        meso().current_dir(self.dir.path()).args(args).output().unwrap()
-    }
-}
-
-const RECIPE: &str = r#"Recipe(
-    version: 2,
-    nodes: {
-        "img": LoadImage(path: "in.png"),
-        "png": SaveImage(image: "img", path: "copy.png"),
-        "exr": SaveImage(image: "img.image", path: "copy.exr"),
-    },
-    outputs: ["png", "exr"],
-)"#;
 
 fn json(out: &Output) -> serde_json::Value {
     assert!(out.status.success() || out.status.code() == Some(1), "{}", String::from_utf8_lossy(&out.stderr));
@@ -210,11 +170,6 @@ fn hashes_of_outputs(d: &Dir, out: &str) -> Vec<(String, String)> {
     v
 }
 
-/// FNV-1a, an independent content fingerprint for comparing outputs.
-fn fnv(b: &[u8]) -> u64 {
-    b.iter().fold(0xcbf29ce484222325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x100000001b3))
-}
-
 #[test]
 fn two_concurrent_runs_on_one_cache_both_succeed_with_identical_results() {
     let d = Dir::new();
@@ -239,41 +194,141 @@ fn two_concurrent_runs_on_one_cache_both_succeed_with_identical_results() {
     assert_eq!(hashes_of_outputs(&d, "o0").len(), 12);
 }
 
-#[test]
-fn a_run_killed_at_any_point_is_followed_by_a_run_with_identical_results() {
-    let d = Dir::new();
-    big(&d);
-    let reference = d.run(&["run", "big.ron", "--quiet", "--no-cache", "--out", "ref"]);
-    assert!(reference.status.success());
-    let want = hashes_of_outputs(&d, "ref");
-    // Time a cold run, then kill runs at spread-out points within it.
-    let t0 = Instant::now();
-    assert!(d.run(&["run", "big.ron", "--quiet", "--cache", "timing-cache", "--out", "t"]).status.success());
-    let cold = t0.elapsed();
-    let mut seed = 0x2545f4914f6cdd1du64;
-    for round in 0..6 {
-        seed ^= seed << 13;
-        seed ^= seed >> 7;
-        seed ^= seed << 17;
-        let at = cold.mul_f64((seed % 1000) as f64 / 1000.0);
-        let mut child = meso()
-            .current_dir(d.dir.path())
-            .args(["run", "big.ron", "--quiet", "--out", "k"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
-        std::thread::sleep(at);
-        let _ = child.kill(); // SIGKILL on Unix
-        let _ = child.wait();
-        let after = d.run(&["run", "big.ron", "--json", "--out", "k"]);
-        assert!(after.status.success(), "round {round}: {}", String::from_utf8_lossy(&after.stderr));
-        assert_eq!(hashes_of_outputs(&d, "k"), want, "round {round}, killed after {at:?}");
-        // Start the next round from a partially filled cache, as a kill leaves it.
-        if round % 2 == 1 {
-            d.run(&["cache", "clear", "big.ron"]);
-        }
+/// Several node kinds (image I/O, two crack patterns and their morph, a BTF
+/// synthesized on one of them and its factorization) writing seven files of
+/// five formats, so that a run has many points to be killed at.
+const SEVERAL: &str = r#"Recipe(
+    version: 2,
+    nodes: {
+        "img": LoadImage(path: "big.png"),
+        "a": Crack(width: 96, height: 96, seed: 1, scales: [(sites: 40)]),
+        "b": Crack(width: 96, height: 96, seed: 2, scales: [(sites: 60, orientation_deg: 30.0)]),
+        "m": CrackMorph(from: "a", to: "b", t: 0.5),
+        "btf": Synth(heightmap: "a.height", width: 24, height: 24, depth: 2.0,
+            brdf: Lambertian(albedo: (0.6, 0.4, 0.2)),
+            views: Rings(rings: 1, max_theta_deg: 30.0), lights: Rings(rings: 2, max_theta_deg: 60.0)),
+        "fit": Factorize(btf: "btf", method: Global(rank: Fixed(2)), seed: 3),
+        "img_png": SaveImage(image: "img", path: "img.png"),
+        "img_exr": SaveImage(image: "img", path: "img.exr"),
+        "a_png": SaveImage(image: "a.preview", path: "a.png"),
+        "m_exr": SaveImage(image: "m.height", path: "m.exr"),
+        "m_sites": SaveSites(pattern: "m", path: "m-sites.ron"),
+        "btf_save": SaveBtf(btf: "btf", path: "dense.btf"),
+        "fit_save": SaveBtf(btf: "fit", path: "fit.btf"),
+    },
+    outputs: ["img_png", "img_exr", "a_png", "m_exr", "m_sites", "btf_save", "fit_save"],
+)"#;
+
+/// A temporary file of [`meso_engine::fsutil::write_atomic`] (`.name.pid.n.tmp`):
+/// what a killed run may leave beside its outputs, never under a final name.
+fn is_temporary(name: &str) -> bool {
+    name.starts_with('.') && name.ends_with(".tmp")
+}
+
+/// The outputs under their final names.
+fn finals(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    common::files(dir).into_iter().filter(|(n, _)| !is_temporary(n)).collect()
+}
+
+/// xorshift64: the seeded sequence of kill delays.
+struct Delays(u64);
+
+impl Delays {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
     }
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    let Ok(rd) = std::fs::read_dir(dir) else { return 0 };
+    rd.map(|e| e.unwrap().path()).map(|p| if p.is_dir() { dir_bytes(&p) } else { p.metadata().unwrap().len() }).sum()
+}
+
+/// Issue 11: runs killed by SIGKILL at seeded pseudo-random points spread over
+/// a run's measured duration. After every kill each output is either absent
+/// or byte for byte the uninterrupted run's; the next run completes from what
+/// the kill left with identical outputs; at the end the cache serves the
+/// whole recipe.
+#[test]
+fn runs_killed_at_random_points_leave_no_half_written_output_and_a_usable_cache() {
+    const ROUNDS: usize = 30;
+    let d = Dir::new();
+    d.png("big.png", 300, 200, 3);
+    d.write("several.ron", SEVERAL);
+    let reference = d.run(&["run", "several.ron", "--quiet", "--no-cache", "--out", "ref"]);
+    assert!(reference.status.success(), "{}", String::from_utf8_lossy(&reference.stderr));
+    let want = common::files(&d.path("ref"));
+    assert_eq!(want.len(), 7, "{:?}", want.iter().map(|f| &f.0).collect::<Vec<_>>());
+    // A cold run with a cache, as the killed runs start: its duration spans the kill points.
+    let t0 = Instant::now();
+    let cold = d.run(&["run", "several.ron", "--quiet", "--cache", "timing-cache", "--out", "t"]);
+    let cold_time = t0.elapsed();
+    assert!(cold.status.success() && common::files(&d.path("t")) == want, "a cached run differs from --no-cache");
+
+    let mut delays = Delays(0x2545f4914f6cdd1d);
+    let (mut kills, mut mid_run, mut partial) = (0, 0, 0);
+    for round in 0..ROUNDS {
+        // Rounds start from an empty cache without outputs, an empty cache
+        // beside complete outputs (which the run overwrites), or half a cache.
+        match round % 3 {
+            0 => {
+                let _ = std::fs::remove_dir_all(d.path(".meso-cache"));
+                let _ = std::fs::remove_dir_all(d.path("k"));
+            }
+            1 => {
+                let _ = std::fs::remove_dir_all(d.path(".meso-cache"));
+            }
+            _ => {
+                let half = (dir_bytes(&d.path(".meso-cache")) / 2).to_string();
+                let gc = d.run(&["cache", "gc", "several.ron", "--cache-limit", &half]);
+                assert!(gc.status.success(), "{}", String::from_utf8_lossy(&gc.stderr));
+            }
+        }
+        // One or two kills; a second one finds the cache the first left.
+        for _ in 0..1 + delays.next() % 2 {
+            // up to 0.9 of a cold run: runs on a partial cache are shorter
+            let at = cold_time.mul_f64(0.9 * (delays.next() % 1000) as f64 / 1000.0);
+            let mut child = meso()
+                .current_dir(d.root())
+                .args(["run", "several.ron", "--quiet", "--out", "k"])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap();
+            std::thread::sleep(at);
+            kills += 1;
+            if child.try_wait().unwrap().is_none() {
+                mid_run += 1;
+            }
+            let _ = child.kill(); // SIGKILL on Unix
+            let _ = child.wait();
+            let left = finals(&d.path("k"));
+            for (name, bytes) in &left {
+                let same = want.iter().any(|(n, b)| n == name && b == bytes);
+                assert!(same, "round {round}, killed after {at:?}: `{name}` is not the uninterrupted run's");
+            }
+            if !left.is_empty() && left.len() < want.len() {
+                partial += 1;
+            }
+        }
+        let after = d.run(&["run", "several.ron", "--json", "--out", "k"]);
+        assert!(after.status.success(), "round {round}: {}", String::from_utf8_lossy(&after.stderr));
+        let v = json(&after);
+        assert!(statuses(&v).iter().all(|(_, s)| s == "ran" || s == "cached"), "round {round}: {v}");
+        assert!(finals(&d.path("k")) == want, "round {round}: the run after a kill wrote other outputs");
+    }
+    // The cache the last round left serves everything, with the same outputs.
+    let last = d.run(&["run", "several.ron", "--json", "--out", "k"]);
+    let v = json(&last);
+    assert!(statuses(&v).iter().all(|(_, s)| s == "cached"), "{v}");
+    assert!(finals(&d.path("k")) == want);
+    // The kills must have hit running processes; with delays spread over a
+    // cold run's duration most do (fewer when the machine speeds up meanwhile).
+    eprintln!("{kills} kills, {mid_run} mid-run, {partial} left some outputs; cold run {cold_time:?}");
+    assert!(4 * mid_run >= kills, "only {mid_run} of {kills} kills hit a running process");
 }
 
 #[test]

@@ -6,82 +6,24 @@
 //! SIGXFSZ ignored, so every write past the limit fails with EFBIG exactly
 //! where a full disk fails with ENOSPC, in the cache as in the outputs.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn meso() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_meso"))
-}
-
-/// An RGB PNG of noise-like pixels: incompressible enough that its copies
-/// (PNG and f32 EXR) are larger than the file size limit below.
-fn write_png(path: &Path, w: u32, h: u32, seed: u32) {
-    let mut s = seed.wrapping_mul(2654435761).wrapping_add(1);
-    let img = image::RgbImage::from_fn(w, h, |_, _| {
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s >> 24) as u8
-        };
-        image::Rgb([next(), next(), next()])
-    });
-    img.save(path).unwrap();
-}
-
-const RECIPE: &str = r#"Recipe(
-    version: 2,
-    nodes: {
-        "img": LoadImage(path: "in.png"),
-        "png": SaveImage(image: "img", path: "copy.png"),
-        "exr": SaveImage(image: "img.image", path: "copy.exr"),
-    },
-    outputs: ["png", "exr"],
-)"#;
-
-/// Output files by name (hidden temporaries included, so that a leftover
-/// half-written file would show), with their bytes.
-fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
-        .collect();
-    v.sort();
-    v
-}
-
-fn run_in(dir: &Path, args: &[&str]) -> Output {
-    meso().current_dir(dir).args(args).output().unwrap()
-}
-
-/// `meso args` under a file size limit of `kib` KiB with SIGXFSZ ignored.
-fn run_limited(dir: &Path, kib: u64, args: &[&str]) -> Output {
-    let bin = PathBuf::from(env!("CARGO_BIN_EXE_meso"));
-    Command::new("bash")
-        .current_dir(dir)
-        .arg("-c")
-        .arg(format!("trap '' XFSZ; ulimit -f {kib}; exec \"$0\" \"$@\""))
-        .arg(bin)
-        .args(args)
-        .output()
-        .unwrap()
-}
+use common::{files, Dir, RECIPE};
 
 #[test]
 fn a_full_disk_is_a_clear_error_and_leaves_earlier_outputs_intact() {
-    let d = tempfile::tempdir().unwrap();
-    let dir = d.path();
-    std::fs::write(dir.join("r.ron"), RECIPE).unwrap();
-    write_png(&dir.join("in.png"), 8, 4, 1);
-    let first = run_in(dir, &["run", "r.ron", "--quiet", "--out", "out"]);
+    let d = Dir::empty();
+    let dir = d.root();
+    d.write("r.ron", RECIPE);
+    d.noise_png("in.png", 8, 4, 1);
+    let first = d.run(&["run", "r.ron", "--quiet", "--out", "out"]);
     assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
     let earlier = files(&dir.join("out"));
     assert_eq!(earlier.iter().map(|f| f.0.as_str()).collect::<Vec<_>>(), ["copy.exr", "copy.png"]);
 
     // a new input whose outputs (about 0.75 MB PNG, 2.9 MB EXR) do not fit
-    write_png(&dir.join("in.png"), 600, 400, 2);
-    let full = run_limited(dir, 256, &["run", "r.ron", "--quiet", "--out", "out"]);
+    d.noise_png("in.png", 600, 400, 2);
+    let full = d.run_limited(256, &["run", "r.ron", "--quiet", "--out", "out"]);
     let err = String::from_utf8_lossy(&full.stderr);
     assert!(!full.status.success(), "a run that cannot write its outputs succeeded");
     assert_ne!(full.status.code(), None, "killed by a signal instead of failing: {err}");
@@ -91,9 +33,9 @@ fn a_full_disk_is_a_clear_error_and_leaves_earlier_outputs_intact() {
 
     // with room again, the run completes from whatever the cache holds and
     // matches a run that never saw a full disk
-    let again = run_in(dir, &["run", "r.ron", "--quiet", "--out", "out"]);
+    let again = d.run(&["run", "r.ron", "--quiet", "--out", "out"]);
     assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
-    let fresh = run_in(dir, &["run", "r.ron", "--quiet", "--no-cache", "--out", "fresh"]);
+    let fresh = d.run(&["run", "r.ron", "--quiet", "--no-cache", "--out", "fresh"]);
     assert!(fresh.status.success(), "{}", String::from_utf8_lossy(&fresh.stderr));
     let (a, b) = (files(&dir.join("out")), files(&dir.join("fresh")));
     assert_eq!(a.len(), 2);
@@ -110,8 +52,8 @@ fn btf_bytes(w: u64, h: u64, views: u64, lights: u64) -> (u64, String) {
 #[test]
 fn data_over_the_memory_budget_fails_early_saying_how_much_it_needs() {
     use meso_nodes::btf::Sampling;
-    let d = tempfile::tempdir().unwrap();
-    let dir = d.path();
+    let d = Dir::empty();
+    let dir = d.root();
     let (nv, nl) = (Sampling::rings(1, 30.0).len() as u64, Sampling::rings(2, 60.0).len() as u64);
     let recipe = r#"Recipe(
     version: 2,
@@ -130,14 +72,14 @@ fn data_over_the_memory_budget_fails_early_saying_how_much_it_needs() {
     std::fs::write(dir.join("r.ron"), recipe).unwrap();
     let (need, human) = btf_bytes(32, 32, nv, nl);
     assert!(need > 1 << 20);
-    let out = run_in(dir, &["run", "r.ron", "--quiet", "--memory-budget", "1MiB", "--out", "out"]);
+    let out = d.run(&["run", "r.ron", "--quiet", "--memory-budget", "1MiB", "--out", "out"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("btf"), "the failing node is not named: {err}");
     assert!(err.contains(&human) && err.contains("1.00 MiB"), "the message does not say {human} of 1 MiB: {err}");
     assert!(!dir.join("out/c.btf").exists());
     // the same recipe within the budget runs (the error was the budget's)
-    let ok = run_in(dir, &["run", "r.ron", "--quiet", "--memory-budget", "64MiB", "--out", "out"]);
+    let ok = d.run(&["run", "r.ron", "--quiet", "--memory-budget", "64MiB", "--out", "out"]);
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
 
     // a loaded image stack: refused from its first image, before the BTF exists
@@ -164,7 +106,7 @@ fn data_over_the_memory_budget_fails_early_saying_how_much_it_needs() {
     let lights = Sampling::rings(1, 45.0).len() as u64;
     let (need, human) = btf_bytes(64, 64, views, lights);
     assert!(need > 64 << 10);
-    let out = run_in(dir, &["run", "load.ron", "--quiet", "--memory-budget", "64KiB", "--out", "out"]);
+    let out = d.run(&["run", "load.ron", "--quiet", "--memory-budget", "64KiB", "--out", "out"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains(&human) && err.contains("64.00 KiB"), "the message does not say {human} of 64 KiB: {err}");
