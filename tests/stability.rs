@@ -573,7 +573,7 @@ fn interpolation_of_mismatched_inputs_is_a_clear_error() {
     };
     assert!(matches!(naive(&small), Err(InterpolateError::Size { index: 1, got_w: 2, got_h: 2, .. })));
     assert!(matches!(naive(&grey), Err(InterpolateError::Mismatch { index: 1, what: "channels", .. })));
-    let e = naive(&resampled).err().expect("another light sampling accepted");
+    let e = naive(&resampled).expect_err("another light sampling accepted");
     assert!(matches!(e, InterpolateError::Mismatch { what: "light sampling", .. }), "{e}");
     assert!(e.to_string().contains("resample"), "{e}");
     assert!(matches!(blend_naive(&[], budget), Err(InterpolateError::NoInputs)));
