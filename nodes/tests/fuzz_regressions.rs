@@ -1,17 +1,20 @@
-//! Inputs the fuzzers (fuzz/, docs/fuzzing.md) found crashing, and the seed
-//! corpora, replayed through the same calls as the fuzz targets. A crasher
-//! must now be a clear error (or, where the input was valid, the right
-//! result); a seed must still be read.
+//! Inputs the fuzzers (fuzz/, docs/fuzzing.md) found crashing, the seed
+//! corpora and the fuzzers' minimized corpora, replayed through the same
+//! calls as the fuzz targets. A crasher must now be a clear error (or, where
+//! the input was valid, the right result); a seed must still be read; a
+//! corpus input may give any result but must not panic.
 //!
-//! Files live in `tests/fuzz_regressions/<target>/` (crashers) and
-//! `../fuzz/seeds/<target>/` (valid seeds). To add a crasher, copy it from
-//! `fuzz/artifacts/<target>/` into the first directory.
+//! Files live in `tests/fuzz_regressions/<target>/` (crashers),
+//! `../fuzz/seeds/<target>/` (valid seeds) and `tests/fuzz_corpus/<target>/`
+//! (the output of `cargo fuzz cmin`, see docs/fuzzing.md). To add a
+//! crasher, copy it from `fuzz/artifacts/<target>/` into the first directory.
 
 use meso_engine::{recipe, Registry};
 use meso_nodes::formats::{
     decode_image_bytes, read_angle_archive, read_bdif_bytes, read_dfmf_bytes, read_fmf_bytes, read_image_stack,
-    ArchiveOptions, FormatError, ReadOptions,
+    ArchiveOptions, FormatError, HdrOrientation, NegativePolicy, ReadOptions,
 };
+use meso_nodes::BtfSource;
 use std::path::{Path, PathBuf};
 
 fn files(dir: &Path) -> Vec<PathBuf> {
@@ -25,6 +28,12 @@ fn files(dir: &Path) -> Vec<PathBuf> {
 
 fn crashers(target: &str) -> Vec<PathBuf> {
     files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz_regressions").join(target))
+}
+
+fn corpus(target: &str) -> Vec<PathBuf> {
+    let found = files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz_corpus").join(target));
+    assert!(found.len() >= 10, "the minimized {target} corpus is missing");
+    found
 }
 
 fn seeds(target: &str) -> Vec<PathBuf> {
@@ -60,8 +69,15 @@ fn recipe_crashers_are_errors_and_seeds_load() {
     }
 }
 
-/// The btf target: every reader on the same bytes; true if any accepted them.
+/// The btf target: every reader on the same bytes (a DFMF that loads is
+/// decoded at its last texel); `Ok` if any accepted them.
 fn read_btf(bytes: &[u8]) -> Result<(), Vec<FormatError>> {
+    if let Ok(d) = read_dfmf_bytes(bytes) {
+        let (v, l) = (d.views().len() - 1, d.lights().len() - 1);
+        let mut out = vec![0f32; d.channels()];
+        d.decode(v, l, d.width() - 1, d.height() - 1, &mut out);
+        let _ = d.ranks();
+    }
     let errs: Vec<FormatError> = [
         read_dfmf_bytes(bytes).map(|_| ()),
         read_bdif_bytes(bytes, 64 << 20).map(|_| ()),
@@ -96,7 +112,12 @@ fn read_image(data: &[u8]) -> Result<(), FormatError> {
         srgb_8bit: sel & 1 != 0,
         srgb_16bit: sel & 2 != 0,
         keep_alpha: sel & 4 != 0,
-        ..ReadOptions::default()
+        negative: match (sel >> 3) % 3 {
+            0 => NegativePolicy::Keep,
+            1 => NegativePolicy::Clamp,
+            _ => NegativePolicy::Error,
+        },
+        hdr_orientation: if sel & 32 != 0 { HdrOrientation::BtfExtractor } else { HdrOrientation::Header },
     };
     decode_image_bytes(bytes, "fuzz", &opts).map(|_| ())
 }
@@ -129,15 +150,7 @@ fn read_archive(data: &[u8], dir: &Path) -> Result<meso_nodes::Btf, FormatError>
 
 #[test]
 fn archive_crashers_are_errors_and_seeds_read() {
-    use meso_nodes::formats::{encode_exr, encode_png, PngOptions};
-    use meso_nodes::Image;
-    let d = tempfile::tempdir().unwrap();
-    let one = Image::from_data(1, 1, 3, vec![0.25, 0.5, 0.75]);
-    let two = Image::from_data(2, 1, 3, vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6]);
-    std::fs::write(d.path().join("a.png"), encode_png(&one, &PngOptions::default()).unwrap()).unwrap();
-    std::fs::write(d.path().join("b.png"), encode_png(&one, &PngOptions::linear16()).unwrap()).unwrap();
-    std::fs::write(d.path().join("c.exr"), encode_exr(&one).unwrap()).unwrap();
-    std::fs::write(d.path().join("d.exr"), encode_exr(&two).unwrap()).unwrap();
+    let d = archive_dir();
     let found = crashers("archive");
     assert!(!found.is_empty(), "the archive crashers are missing");
     for p in found {
@@ -160,4 +173,58 @@ fn archive_crashers_are_errors_and_seeds_read() {
             r.unwrap_or_else(|e| panic!("{name}: {e}"));
         }
     }
+}
+
+/// The stack images the archive target writes beside its manifests.
+fn archive_dir() -> tempfile::TempDir {
+    use meso_nodes::formats::{encode_exr, encode_png, PngOptions};
+    use meso_nodes::Image;
+    let d = tempfile::tempdir().unwrap();
+    let one = Image::from_data(1, 1, 3, vec![0.25, 0.5, 0.75]);
+    let two = Image::from_data(2, 1, 3, vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6]);
+    std::fs::write(d.path().join("a.png"), encode_png(&one, &PngOptions::default()).unwrap()).unwrap();
+    std::fs::write(d.path().join("b.png"), encode_png(&one, &PngOptions::linear16()).unwrap()).unwrap();
+    std::fs::write(d.path().join("c.exr"), encode_exr(&one).unwrap()).unwrap();
+    std::fs::write(d.path().join("d.exr"), encode_exr(&two).unwrap()).unwrap();
+    d
+}
+
+/// Every input of a minimized corpus through `read`: any result, no panic
+/// (a panic names the input).
+fn replay(target: &str, read: impl Fn(&[u8])) {
+    for p in corpus(target) {
+        let bytes = std::fs::read(&p).unwrap();
+        if std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read(&bytes))).is_err() {
+            panic!("{target} corpus input {} panicked", p.display());
+        }
+    }
+}
+
+#[test]
+fn the_recipe_corpus_loads_or_fails_without_panicking() {
+    replay("recipe", |b| {
+        let _ = load_recipe(b);
+    });
+}
+
+#[test]
+fn the_btf_corpus_reads_or_fails_without_panicking() {
+    replay("btf", |b| {
+        let _ = read_btf(b);
+    });
+}
+
+#[test]
+fn the_image_corpus_decodes_or_fails_without_panicking() {
+    replay("image", |b| {
+        let _ = read_image(b);
+    });
+}
+
+#[test]
+fn the_archive_corpus_reads_or_fails_without_panicking() {
+    let d = archive_dir();
+    replay("archive", |b| {
+        let _ = read_archive(b, d.path());
+    });
 }
