@@ -1,7 +1,11 @@
 //! Benchmark of BTF analogies: one 256x256 analogy with a 12-D appearance
 //! space (gravel as source feature and appearance, a swirl-warped gravel as
-//! target), timing the precomputation and the synthesis separately for both
-//! search methods, and the feature error of the result against the target.
+//! target), timing the precomputation (cached by the engine: node
+//! `AnalogySource`) and the synthesis (what a watch-mode edit pays)
+//! separately for both search methods, and the feature error of the result
+//! against the target. The same guide pair and output size go through the
+//! guided synthesis of the `texture-synthesis` crate (Embark) for the time
+//! ratio; its error is printed too.
 //!
 //! Run: `cargo run --release -p meso-nodes --example bench_analogy [size] [threads]`
 
@@ -10,6 +14,7 @@ use meso_nodes::analogy::{
 };
 use meso_nodes::Image;
 use std::time::Instant;
+use texture_synthesis as ts;
 
 fn gravel(size: u32) -> Image {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/data/gravel.png");
@@ -41,6 +46,30 @@ fn rmse(a: &[f32], b: &[f32]) -> f64 {
     (a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
 }
 
+/// A grey image as an 8-bit RGB image of the crate's `image` version.
+fn to_ts(img: &Image) -> ts::image::DynamicImage {
+    let px: Vec<u8> = img.data().iter().flat_map(|v| [(v.clamp(0.0, 1.0) * 255.0).round() as u8; 3]).collect();
+    let buf = ts::image::RgbImage::from_raw(img.width() as u32, img.height() as u32, px).unwrap();
+    ts::image::DynamicImage::ImageRgb8(buf)
+}
+
+/// Guided synthesis by `texture-synthesis`: example A with guide A, target guide B.
+/// Returns (seconds, grey output).
+fn texture_synthesis_guided(a: &Image, b: &Image, threads: usize) -> (f64, Vec<f32>) {
+    let t = Instant::now();
+    let session = ts::Session::builder()
+        .add_example(ts::Example::builder(to_ts(a)).with_guide(to_ts(a)))
+        .load_target_guide(to_ts(b))
+        .output_size(ts::Dims::new(b.width() as u32, b.height() as u32))
+        .max_thread_count(threads)
+        .seed(0)
+        .build()
+        .expect("texture-synthesis session");
+    let out = session.run(None).into_image().to_luma8();
+    let secs = t.elapsed().as_secs_f64();
+    (secs, out.into_raw().iter().map(|&v| v as f32 / 255.0).collect())
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let size: u32 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(256);
@@ -49,6 +78,7 @@ fn main() {
     let a = gravel(size);
     let b = swirl(&a);
     println!("analogy benchmark: {size}x{size} source and target, {threads} threads");
+    let mut coherence_secs = f64::NAN;
     for method in [SearchMethod::Coherence, SearchMethod::PatchMatch] {
         let p = AnalogyParams { method, ..AnalogyParams::default() };
         let t = Instant::now();
@@ -57,10 +87,13 @@ fn main() {
         let t = Instant::now();
         let map = synthesize(&idx, &b, &p).unwrap();
         let syn = t.elapsed().as_secs_f64();
+        if method == SearchMethod::Coherence {
+            coherence_secs = syn;
+        }
         let got = apply_to_image(&map, &a).unwrap();
         println!(
-            "{method:?}: appearance space {} channels, {} levels; prepare {prep:.3} s, synthesize {syn:.3} s, \
-             feature rmse {:.4}",
+            "{method:?}: appearance space {} channels, {} levels; prepare (cached) {prep:.3} s, \
+             synthesize (per edit) {syn:.3} s, feature rmse {:.4}",
             idx.appearance().channels(),
             idx.levels(),
             rmse(got.data(), b.data())
@@ -74,4 +107,11 @@ fn main() {
         t.elapsed().as_secs_f64(),
         rmse(got.data(), b.data())
     );
+    let (ts_secs, ts_out) = texture_synthesis_guided(&a, &b, threads);
+    println!(
+        "texture-synthesis 0.8 guided synthesis (same guides and size, {threads} threads): {ts_secs:.3} s, \
+         feature rmse {:.4}",
+        rmse(&ts_out, b.data())
+    );
+    println!("ratio Coherence synthesis / texture-synthesis: {:.3}", coherence_secs / ts_secs);
 }

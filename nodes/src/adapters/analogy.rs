@@ -1,9 +1,10 @@
-//! Nodes `BtfFeatures` (a BTF reduced to a feature image), `Analogy` (the
-//! coordinate map that makes a source follow an edited feature image) and
-//! `ApplyMap` / `ApplyMapImage` (gather a BTF or any per-texel map through it).
+//! Nodes `BtfFeatures` (a BTF reduced to a feature image), `AnalogySource`
+//! (the cached precomputation of a source), `Analogy` (the coordinate map
+//! that makes a source follow an edited feature image) and `ApplyMap` /
+//! `ApplyMapImage` (gather a BTF or any per-texel map through it).
 
 use crate::analogy::{apply_to_btf, apply_to_image, btf_features, prepare_source, synthesize, AnalogyParams};
-use crate::analogy::{BtfFeatureMethod, CoordMap};
+use crate::analogy::{BtfFeatureMethod, CoordMap, SourceIndex, SourceParams};
 use crate::{Btf, Image};
 use meso_engine::{Ctx, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
@@ -33,31 +34,52 @@ impl Node for BtfFeatures {
     }
 }
 
-pub struct Analogy;
+pub struct AnalogySource;
 
-impl Node for Analogy {
-    const KIND: &'static str = "Analogy";
+impl Node for AnalogySource {
+    const KIND: &'static str = "AnalogySource";
     const VERSION: u32 = 1;
-    const DOC: &'static str = "Multi-level image analogy: per target texel, the source texel to copy (a CoordMap)";
+    const DOC: &'static str =
+        "Precompute an analogy source: appearance spaces, pyramids, kd-trees, k-coherence sets (cached)";
     const INPUTS: &'static [Port] = &[
-        Port::new("source", &["Image"], "source feature A (height + normals, one BTF image, ...)"),
+        Port::new("feature", &["Image"], "source feature A (height + normals, one BTF image, ...)"),
         Port::new("appearance", &["Image"], "source appearance A' (e.g. BtfFeatures); default A").optional(),
-        Port::new("target", &["Image"], "edited target feature B, same channels as A"),
     ];
-    const OUTPUTS: &'static [Port] = &[Port::new("map", &["CoordMap"], "per target texel, a source texel")];
-    type Params = AnalogyParams;
+    const OUTPUTS: &'static [Port] = &[Port::new("index", &["AnalogySource"], "the precomputed source")];
+    type Params = SourceParams;
 
     fn check(p: &Self::Params) -> Result<(), ParamError> {
         p.validate().map_err(|e| ParamError::whole(e.to_string()))
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let a = ctx.input::<Image>("source")?;
+        let a = ctx.input::<Image>("feature")?;
         let ap = ctx.input_opt::<Image>("appearance")?.unwrap_or(a);
-        ctx.progress(0, 2, "source index");
-        let idx = prepare_source(a, ap, &p.source)?;
-        ctx.progress(1, 2, "synthesis");
-        let map = synthesize(&idx, ctx.input::<Image>("target")?, p)?;
+        ctx.output("index", prepare_source(a, ap, p)?);
+        Ok(())
+    }
+}
+
+pub struct Analogy;
+
+impl Node for Analogy {
+    const KIND: &'static str = "Analogy";
+    const VERSION: u32 = 2;
+    const DOC: &'static str = "Multi-level image analogy: per target texel, the source texel to copy (a CoordMap)";
+    const INPUTS: &'static [Port] = &[
+        Port::new("source", &["AnalogySource"], "the precomputed source (node AnalogySource)"),
+        Port::new("target", &["Image"], "edited target feature B, same channels as the source feature"),
+    ];
+    const OUTPUTS: &'static [Port] = &[Port::new("map", &["CoordMap"], "per target texel, a source texel")];
+    type Params = AnalogyParams;
+
+    fn check(p: &Self::Params) -> Result<(), ParamError> {
+        p.validate_search().map_err(|e| ParamError::whole(e.to_string()))
+    }
+
+    fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let idx = ctx.input::<SourceIndex>("source")?;
+        let map = synthesize(idx, ctx.input::<Image>("target")?, p)?;
         ctx.output("map", map);
         Ok(())
     }

@@ -27,6 +27,7 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register_decoder("Dfmf", crate::formats::Dfmf::decode_value);
     reg.register_decoder("CrackPattern", crate::crack::CrackPattern::decode_value);
     reg.register_decoder("CoordMap", crate::analogy::CoordMap::decode_value);
+    reg.register_decoder("AnalogySource", crate::analogy::SourceIndex::decode_value);
     reg.register_decoder("MaterialDb", crate::interpolate::MaterialDb::decode_value);
     reg.register::<image::LoadImage>();
     reg.register::<image::SaveImage>();
@@ -47,6 +48,7 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register::<crack::CrackFit>();
     reg.register::<crack::SaveSites>();
     reg.register::<analogy::BtfFeatures>();
+    reg.register::<analogy::AnalogySource>();
     reg.register::<analogy::Analogy>();
     reg.register::<analogy::ApplyMap>();
     reg.register::<analogy::ApplyMapImage>();

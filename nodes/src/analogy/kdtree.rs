@@ -1,7 +1,13 @@
 //! An exact k-nearest-neighbour kd-tree over f32 points (squared L2), the
 //! nearest-neighbour fallback of the k-coherence search and the builder of
 //! the k-coherence sets. Ties are broken by point index, so results never
-//! depend on the build or the query order.
+//! depend on the build or the query order. Queries run best bin first (Beis
+//! and Lowe): leaves in order of their lower distance bound, optionally
+//! stopping after a budget of leaves, which makes high-dimensional queries
+//! approximate but fast; without a budget the answer is exact.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 
 const LEAF: usize = 8;
 
@@ -94,39 +100,69 @@ impl KdTree {
     }
 
     /// The `k` nearest points to `q` for which `keep(index)` holds,
-    /// sorted by (squared distance, index).
+    /// sorted by (squared distance, index). Exact.
     pub fn nearest(&self, q: &[f32], k: usize, keep: impl Fn(u32) -> bool) -> Vec<(f32, u32)> {
+        self.nearest_within(q, k, usize::MAX, keep)
+    }
+
+    /// Like [`Self::nearest`], but visits at most `max_leaves` leaves (of
+    /// at most 8 points each), nearest bins first: approximate, deterministic.
+    pub fn nearest_within(&self, q: &[f32], k: usize, max_leaves: usize, keep: impl Fn(u32) -> bool) -> Vec<(f32, u32)> {
         let mut best = Best::new(k.max(1));
-        if !self.nodes.is_empty() {
-            self.search(0, q, &mut best, &keep);
+        if self.nodes.is_empty() {
+            return best.items;
+        }
+        // Min-heap of (lower bound, node); non-negative f32 order like their bits.
+        let mut heap = BinaryHeap::new();
+        heap.push(Reverse((0u32, 0usize)));
+        let mut leaves = 0;
+        while let Some(Reverse((bound, node))) = heap.pop() {
+            if f32::from_bits(bound) > best.worst() || leaves >= max_leaves {
+                break;
+            }
+            let mut n = node;
+            loop {
+                match self.nodes[n] {
+                    Node::Leaf { start, end } => {
+                        for p in start..end {
+                            let i = self.order[p];
+                            if keep(i) {
+                                best.push(sq_dist(&self.points[p * self.dim..(p + 1) * self.dim], q), i);
+                            }
+                        }
+                        leaves += 1;
+                        break;
+                    }
+                    Node::Split { dim, value, left, right } => {
+                        let diff = q[dim] - value;
+                        let (near, far) = if diff < 0.0 { (left, right) } else { (right, left) };
+                        // Points equal to the split value may sit on either side: `<=` visits on ties.
+                        let b = f32::from_bits(bound).max(diff * diff);
+                        if b <= best.worst() {
+                            heap.push(Reverse((b.to_bits(), far)));
+                        }
+                        n = near;
+                    }
+                }
+            }
         }
         best.items
     }
+}
 
-    fn search(&self, node: usize, q: &[f32], best: &mut Best, keep: &impl Fn(u32) -> bool) {
-        match self.nodes[node] {
-            Node::Leaf { start, end } => {
-                for p in start..end {
-                    let i = self.order[p];
-                    if !keep(i) {
-                        continue;
-                    }
-                    let pt = &self.points[p * self.dim..(p + 1) * self.dim];
-                    let d: f32 = pt.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum();
-                    best.push(d, i);
-                }
-            }
-            Node::Split { dim, value, left, right } => {
-                let diff = q[dim] - value;
-                let (near, far) = if diff < 0.0 { (left, right) } else { (right, left) };
-                self.search(near, q, best, keep);
-                // Points equal to the split value may sit on either side: visit on ties.
-                if diff * diff <= best.worst() {
-                    self.search(far, q, best, keep);
-                }
-            }
+/// Squared distance, in eight independent lanes so it vectorizes.
+#[inline]
+pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ac.remainder().iter().zip(bc.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
+    for (x, y) in ac.zip(bc) {
+        for l in 0..8 {
+            let d = x[l] - y[l];
+            lanes[l] += d * d;
         }
     }
+    lanes.iter().sum::<f32>() + tail
 }
 
 #[cfg(test)]

@@ -12,13 +12,15 @@
 //! per-texel coefficients of a factorized BTF, and any albedo, roughness,
 //! normal or height map, keeping them all in sync without any refit.
 //!
-//! Precomputation ([`prepare_source`] -> [`SourceIndex`]) is separate from
-//! [`synthesize`], so an engine can cache it and a watch-mode edit of `B` pays
-//! only for the synthesis.
+//! Precomputation ([`prepare_source`] -> [`SourceIndex`]: appearance spaces,
+//! pyramids, kd-trees, k-coherence sets) is separate from [`synthesize`]; the
+//! node `AnalogySource` makes it an engine value of its own, cached, so a
+//! watch-mode edit of `B` pays only for the synthesis.
 
 mod appearance;
 mod coordmap;
 mod features;
+mod index_codec;
 mod kdtree;
 mod pca;
 mod pyramid;

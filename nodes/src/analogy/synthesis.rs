@@ -19,7 +19,7 @@
 
 use super::appearance::{appearance_space, AppearanceParams, AppearanceProjection};
 use super::coordmap::CoordMap;
-use super::kdtree::KdTree;
+use super::kdtree::{sq_dist, KdTree};
 use super::pyramid;
 use super::{check_image, AnalogyError};
 use crate::image::Image;
@@ -33,18 +33,21 @@ use serde::{Deserialize, Serialize};
 pub struct SourceParams {
     /// Appearance spaces of the source feature A and the source appearance A'.
     /// Default: 7x7 neighbourhoods, 12 components, Gaussian weights.
-    pub appearance: AppearanceParams,
+    pub space: AppearanceParams,
     /// Most pyramid levels. Default: 4. Range 1..=12.
     pub max_levels: usize,
     /// The coarsest level keeps at least this many texels on its shorter side. Default: 16.
     pub min_level_size: usize,
     /// k of the k-coherence sets: similar source texels stored per source texel. Default: 5. Range 0..=32.
     pub k_coherence: usize,
+    /// kd-tree leaves (8 texels each) visited per k-coherence query, nearest
+    /// bins first; more is closer to exact and slower. Default: 32. Range 1..
+    pub coherence_leaves: usize,
 }
 
 impl Default for SourceParams {
     fn default() -> Self {
-        Self { appearance: AppearanceParams::default(), max_levels: 4, min_level_size: 16, k_coherence: 5 }
+        Self { space: AppearanceParams::default(), max_levels: 4, min_level_size: 16, k_coherence: 5, coherence_leaves: 32 }
     }
 }
 
@@ -62,7 +65,11 @@ pub enum SearchMethod {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AnalogyParams {
-    /// The precomputation; [`prepare_source`] takes this part.
+    /// The precomputation, for callers that run [`prepare_source`] and
+    /// [`synthesize`] together; [`synthesize`] itself uses the parameters the
+    /// [`SourceIndex`] was built with. Not a recipe parameter: the `Analogy`
+    /// node takes a prebuilt index (node `AnalogySource`).
+    #[serde(skip)]
     pub source: SourceParams,
     /// Default: `Coherence`.
     pub method: SearchMethod,
@@ -81,6 +88,9 @@ pub struct AnalogyParams {
     /// Nearest neighbours of B(q) in A fetched from the kd-tree and ranked by the
     /// full feature distance. Default: 4. Range 1..=64.
     pub ann_candidates: usize,
+    /// kd-tree leaves (8 texels each) visited per nearest-neighbour query,
+    /// nearest bins first: the fallback is approximate, as in Tong et al. Default: 8. Range 1..
+    pub ann_leaves: usize,
     /// Rows per independent strip of the scanline search. Default: 16. Range 1..
     pub strip_rows: usize,
     /// PatchMatch: red-black iterations per level. Default: 4. Range 1..=32.
@@ -99,6 +109,7 @@ impl Default for AnalogyParams {
             kappa: 1.0,
             feature_weight: 4.0,
             ann_candidates: 4,
+            ann_leaves: 8,
             strip_rows: 16,
             iterations: 4,
             seed: 0,
@@ -112,7 +123,7 @@ fn range_err(name: &'static str, value: f64, range: &'static str) -> AnalogyErro
 
 impl SourceParams {
     pub fn validate(&self) -> Result<(), AnalogyError> {
-        self.appearance.validate()?;
+        self.space.validate()?;
         if !(1..=12).contains(&self.max_levels) {
             return Err(range_err("max_levels", self.max_levels as f64, "1..=12"));
         }
@@ -122,13 +133,22 @@ impl SourceParams {
         if self.k_coherence > 32 {
             return Err(range_err("k_coherence", self.k_coherence as f64, "0..=32"));
         }
+        if self.coherence_leaves == 0 {
+            return Err(range_err("coherence_leaves", 0.0, ">= 1"));
+        }
         Ok(())
     }
 }
 
 impl AnalogyParams {
+    /// Checks the precomputation and the search parameters.
     pub fn validate(&self) -> Result<(), AnalogyError> {
         self.source.validate()?;
+        self.validate_search()
+    }
+
+    /// Checks the parameters [`synthesize`] uses (all but `source`).
+    pub fn validate_search(&self) -> Result<(), AnalogyError> {
         if self.radius > 4 {
             return Err(range_err("radius", self.radius as f64, "0..=4"));
         }
@@ -143,6 +163,9 @@ impl AnalogyParams {
         }
         if !(1..=64).contains(&self.ann_candidates) {
             return Err(range_err("ann_candidates", self.ann_candidates as f64, "1..=64"));
+        }
+        if self.ann_leaves == 0 {
+            return Err(range_err("ann_leaves", 0.0, ">= 1"));
         }
         if self.strip_rows == 0 {
             return Err(range_err("strip_rows", 0.0, ">= 1"));
@@ -159,18 +182,18 @@ impl AnalogyParams {
 /// fallback and the k-coherence sets. Build once per source, reuse per edit.
 #[derive(Clone, Debug)]
 pub struct SourceIndex {
-    params: SourceParams,
-    width: usize,
-    height: usize,
+    pub(super) params: SourceParams,
+    pub(super) width: usize,
+    pub(super) height: usize,
     /// Projection of raw feature images onto A's appearance space.
-    feature: AppearanceProjection,
+    pub(super) feature: AppearanceProjection,
     /// Appearance-space pyramids of A and A', finest first.
-    a: Vec<Image>,
-    ap: Vec<Image>,
+    pub(super) a: Vec<Image>,
+    pub(super) ap: Vec<Image>,
     /// kd-tree over the texels of `a[l]`.
-    trees: Vec<KdTree>,
+    pub(super) trees: Vec<KdTree>,
     /// Per level, `k_coherence` similar source texels per source texel.
-    kcoh: Vec<Vec<u32>>,
+    pub(super) kcoh: Vec<Vec<u32>>,
 }
 
 impl SourceIndex {
@@ -221,19 +244,19 @@ pub fn prepare_source(feature: &Image, appearance: &Image, p: &SourceParams) -> 
             got_h: appearance.height(),
         });
     }
-    let (fa, proj) = appearance_space(feature, &p.appearance)?;
-    let (aa, _) = appearance_space(appearance, &p.appearance)?;
+    let (fa, proj) = appearance_space(feature, &p.space)?;
+    let (aa, _) = appearance_space(appearance, &p.space)?;
     let levels = pyramid::level_count(w, h, p.min_level_size, p.max_levels);
     let a = pyramid::build(&fa, levels);
     let ap = pyramid::build(&aa, levels);
     let trees: Vec<KdTree> = a.iter().map(|img| KdTree::build(img.data(), img.channels())).collect();
-    let kcoh = a.iter().zip(&ap).map(|(ai, api)| coherence_sets(ai, api, p.k_coherence)).collect();
+    let kcoh = a.iter().zip(&ap).map(|(ai, api)| coherence_sets(ai, api, p.k_coherence, p.coherence_leaves)).collect();
     Ok(SourceIndex { params: p.clone(), width: w, height: h, feature: proj, a, ap, trees, kcoh })
 }
 
 /// For every texel, the `k` texels most similar in (A, A') outside its
 /// 3x3 neighbourhood; padded with the texel itself when the source is tiny.
-fn coherence_sets(a: &Image, ap: &Image, k: usize) -> Vec<u32> {
+fn coherence_sets(a: &Image, ap: &Image, k: usize, leaves: usize) -> Vec<u32> {
     let (w, n) = (a.width(), a.width() * a.height());
     if k == 0 {
         return Vec::new();
@@ -250,7 +273,7 @@ fn coherence_sets(a: &Image, ap: &Image, k: usize) -> Vec<u32> {
         .into_par_iter()
         .map(|j| {
             let (x, y) = ((j % w) as isize, (j / w) as isize);
-            let found = tree.nearest(&key[j * dim..(j + 1) * dim], k, |i| {
+            let found = tree.nearest_within(&key[j * dim..(j + 1) * dim], k, leaves, |i| {
                 let (ix, iy) = ((i as usize % w) as isize, (i as usize / w) as isize);
                 (ix - x).abs() > 1 || (iy - y).abs() > 1
             });
@@ -298,16 +321,13 @@ struct Level<'a> {
     coherence_factor: f32,
 }
 
-/// Squared distance of `t` and `s`, stopping early once above `bound`.
+/// Squared distance of `t` and `s`, stopping early once above `bound`
+/// (checked every 64 values; lanes of eight so it vectorizes).
 #[inline]
 fn dist_bounded(t: &[f32], s: &[f32], bound: f32) -> f32 {
     let mut acc = 0.0f32;
-    for (tc, sc) in t.chunks(16).zip(s.chunks(16)) {
-        let mut part = 0.0f32;
-        for (a, b) in tc.iter().zip(sc) {
-            part += (a - b) * (a - b);
-        }
-        acc += part;
+    for (tc, sc) in t.chunks(64).zip(s.chunks(64)) {
+        acc += sq_dist(tc, sc);
         if acc > bound {
             return acc;
         }
@@ -478,7 +498,7 @@ fn make_level<'a>(
     let ann: Vec<u32> = (0..tw * th)
         .into_par_iter()
         .map(|q| {
-            let cands = tree.nearest(&bl.data()[q * k..(q + 1) * k], m, |_| true);
+            let cands = tree.nearest_within(&bl.data()[q * k..(q + 1) * k], m, p.ann_leaves, |_| true);
             let mut best = (f32::INFINITY, u32::MAX);
             for &(_, s) in &cands {
                 let d = lv.dist(q, &[], 0, s as usize, best.0);
@@ -637,7 +657,7 @@ fn patchmatch(lv: &Level, init: Vec<u32>, l: usize, p: &AnalogyParams) -> Vec<u3
 /// the multi-level analogy. The map has `b`'s size; every coordinate lies
 /// inside the source.
 pub fn synthesize(idx: &SourceIndex, b: &Image, p: &AnalogyParams) -> Result<CoordMap, AnalogyError> {
-    p.validate()?;
+    p.validate_search()?;
     check_image(b, "target feature")?;
     if b.channels() != idx.feature.channels {
         return Err(AnalogyError::Channels { what: "target feature", want: idx.feature.channels, got: b.channels() });

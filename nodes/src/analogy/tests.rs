@@ -47,8 +47,8 @@ fn recovered(map: &CoordMap, truth: &[(usize, usize)], consider: impl Fn(usize, 
 
 fn small_params() -> AnalogyParams {
     let mut p = AnalogyParams::default();
-    p.source.appearance.components = 8;
-    p.source.appearance.radius = 2;
+    p.source.space.components = 8;
+    p.source.space.radius = 2;
     p.source.max_levels = 3;
     p.source.min_level_size = 8;
     p
