@@ -71,10 +71,10 @@ impl Data for SourceIndex {
         f64s(&mut w, &f.pca.variances);
         w.f64(f.scale);
         w.u64(self.a.len() as u64);
-        for l in 0..self.a.len() {
-            image(&mut w, &self.a[l]);
-            image(&mut w, &self.ap[l]);
-            w.u32s(&self.kcoh[l]);
+        for ((a, ap), kcoh) in self.a.iter().zip(&self.ap).zip(&self.kcoh) {
+            image(&mut w, a);
+            image(&mut w, ap);
+            w.u32s(kcoh);
         }
     }
     fn as_any(&self) -> &dyn Any {

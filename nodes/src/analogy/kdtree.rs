@@ -107,7 +107,13 @@ impl KdTree {
 
     /// Like [`Self::nearest`], but visits at most `max_leaves` leaves (of
     /// at most 8 points each), nearest bins first: approximate, deterministic.
-    pub fn nearest_within(&self, q: &[f32], k: usize, max_leaves: usize, keep: impl Fn(u32) -> bool) -> Vec<(f32, u32)> {
+    pub fn nearest_within(
+        &self,
+        q: &[f32],
+        k: usize,
+        max_leaves: usize,
+        keep: impl Fn(u32) -> bool,
+    ) -> Vec<(f32, u32)> {
         let mut best = Best::new(k.max(1));
         if self.nodes.is_empty() {
             return best.items;
@@ -157,9 +163,8 @@ pub fn sq_dist(a: &[f32], b: &[f32]) -> f32 {
     let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = ac.remainder().iter().zip(bc.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
     for (x, y) in ac.zip(bc) {
-        for l in 0..8 {
-            let d = x[l] - y[l];
-            lanes[l] += d * d;
+        for ((l, a), b) in lanes.iter_mut().zip(x).zip(y) {
+            *l += (a - b) * (a - b);
         }
     }
     lanes.iter().sum::<f32>() + tail
@@ -190,5 +195,28 @@ mod tests {
             all.sort_by(|a, b| a.partial_cmp(b).unwrap());
             assert_eq!(got, all[..6].to_vec());
         }
+    }
+
+    #[test]
+    fn a_leaf_budget_gives_true_distances_in_order_and_near_neighbours() {
+        let mut rng = Rng::new(8);
+        let dim = 12;
+        let n = 4000;
+        let pts: Vec<f32> = (0..n * dim).map(|_| rng.normal() as f32).collect();
+        let tree = KdTree::build(&pts, dim);
+        let dist = |i: u32, q: &[f32]| sq_dist(&pts[i as usize * dim..(i as usize + 1) * dim], q);
+        let mut good = 0;
+        for _ in 0..100 {
+            let q: Vec<f32> = (0..dim).map(|_| rng.normal() as f32).collect();
+            let got = tree.nearest_within(&q, 4, 32, |_| true);
+            assert_eq!(got.len(), 4);
+            assert!(got.windows(2).all(|w| w[0] < w[1]));
+            assert!(got.iter().all(|&(d, i)| d == dist(i, &q)));
+            // Unbounded is exact; 32 leaves (256 of 4000 points) mostly find one of the true 10 nearest.
+            let exact = tree.nearest_within(&q, 10, usize::MAX, |_| true);
+            assert_eq!(exact[..4], tree.nearest(&q, 4, |_| true)[..]);
+            good += (got[0].0 <= exact[9].0) as usize;
+        }
+        assert!(good >= 80, "{good} of 100 approximate queries found one of the 10 nearest");
     }
 }

@@ -47,7 +47,13 @@ pub struct SourceParams {
 
 impl Default for SourceParams {
     fn default() -> Self {
-        Self { space: AppearanceParams::default(), max_levels: 4, min_level_size: 16, k_coherence: 5, coherence_leaves: 32 }
+        Self {
+            space: AppearanceParams::default(),
+            max_levels: 4,
+            min_level_size: 16,
+            k_coherence: 5,
+            coherence_leaves: 32,
+        }
     }
 }
 
@@ -86,7 +92,8 @@ pub struct AnalogyParams {
     /// BTF scenarios 4 gives about 0.75 of the RMSE of 1). Range 0..=100.
     pub feature_weight: f32,
     /// Nearest neighbours of B(q) in A fetched from the kd-tree and ranked by the
-    /// full feature distance. Default: 4. Range 1..=64.
+    /// full feature distance. Default: 1 (more costs a full-row read each and changed
+    /// neither the benchmark nor the scenario errors measurably). Range 1..=64.
     pub ann_candidates: usize,
     /// kd-tree leaves (8 texels each) visited per nearest-neighbour query,
     /// nearest bins first: the fallback is approximate, as in Tong et al. Default: 8. Range 1..
@@ -108,7 +115,7 @@ impl Default for AnalogyParams {
             coarse_radius: 1,
             kappa: 1.0,
             feature_weight: 4.0,
-            ann_candidates: 4,
+            ann_candidates: 1,
             ann_leaves: 8,
             strip_rows: 16,
             iterations: 4,
@@ -410,52 +417,59 @@ fn make_level<'a>(
     let row = nc + offsets.len() * kp;
     let (ac, apc) = if has_coarse { (Some(&idx.a[l + 1]), Some(&idx.ap[l + 1])) } else { (None, None) };
 
-    let src: Vec<f32> = (0..sw * sh)
-        .into_par_iter()
-        .flat_map_iter(|j| {
-            let (x, y) = ((j % sw) as isize, (j / sw) as isize);
-            let mut v = Vec::with_capacity(row);
-            for &(dx, dy) in &fine {
-                v.extend(a.data()[clamp_at(x + dx, y + dy, sw, sh) * k..][..k].iter().map(|z| z * sqf));
+    // Contiguous rows filled in place (no per-texel allocations).
+    let mut src = vec![0.0f32; sw * sh * row];
+    src.par_chunks_mut(row).enumerate().for_each(|(j, v)| {
+        let (x, y) = ((j % sw) as isize, (j / sw) as isize);
+        let mut o = 0;
+        let mut put = |vals: &[f32], scale: f32| {
+            for (d, s) in v[o..o + vals.len()].iter_mut().zip(vals) {
+                *d = s * scale;
             }
-            if let (Some(ac), Some(apc)) = (ac, apc) {
-                let (cw, ch) = (ac.width(), ac.height());
-                for &(dx, dy) in &coarse_off {
-                    v.extend(ac.data()[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch) * k..][..k].iter().map(|z| z * sqf));
-                }
-                for &(dx, dy) in &coarse_off {
-                    v.extend_from_slice(&apc.data()[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch) * kp..][..kp]);
-                }
+            o += vals.len();
+        };
+        for &(dx, dy) in &fine {
+            put(&a.data()[clamp_at(x + dx, y + dy, sw, sh) * k..][..k], sqf);
+        }
+        if let (Some(ac), Some(apc)) = (ac, apc) {
+            let (cw, ch) = (ac.width(), ac.height());
+            for &(dx, dy) in &coarse_off {
+                put(&ac.data()[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch) * k..][..k], sqf);
             }
-            for &(dx, dy) in &offsets {
-                v.extend_from_slice(&ap.data()[clamp_at(x + dx, y + dy, sw, sh) * kp..][..kp]);
+            for &(dx, dy) in &coarse_off {
+                put(&apc.data()[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch) * kp..][..kp], 1.0);
             }
-            v.into_iter()
-        })
-        .collect();
+        }
+        for &(dx, dy) in &offsets {
+            put(&ap.data()[clamp_at(x + dx, y + dy, sw, sh) * kp..][..kp], 1.0);
+        }
+    });
 
     let (bc, coarse_map) = if has_coarse { (Some(&b[l + 1]), coarse) } else { (None, None) };
-    let tgt: Vec<f32> = (0..tw * th)
-        .into_par_iter()
-        .flat_map_iter(|q| {
-            let (x, y) = ((q % tw) as isize, (q / tw) as isize);
-            let mut v = Vec::with_capacity(nc);
-            for &(dx, dy) in &fine {
-                v.extend(bl.data()[clamp_at(x + dx, y + dy, tw, th) * k..][..k].iter().map(|z| z * sqf));
+    let mut tgt = vec![0.0f32; tw * th * nc];
+    tgt.par_chunks_mut(nc.max(1)).enumerate().for_each(|(q, v)| {
+        let (x, y) = ((q % tw) as isize, (q / tw) as isize);
+        let mut o = 0;
+        let mut put = |vals: &[f32], scale: f32| {
+            for (d, s) in v[o..o + vals.len()].iter_mut().zip(vals) {
+                *d = s * scale;
             }
-            if let (Some(bc), Some(cm), Some(apc)) = (bc, coarse_map, apc) {
-                let (cw, ch) = (bc.width(), bc.height());
-                for &(dx, dy) in &coarse_off {
-                    v.extend(bc.data()[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch) * k..][..k].iter().map(|z| z * sqf));
-                }
-                for &(dx, dy) in &coarse_off {
-                    let s = cm[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch)] as usize;
-                    v.extend_from_slice(&apc.data()[s * kp..(s + 1) * kp]);
-                }
+            o += vals.len();
+        };
+        for &(dx, dy) in &fine {
+            put(&bl.data()[clamp_at(x + dx, y + dy, tw, th) * k..][..k], sqf);
+        }
+        if let (Some(bc), Some(cm), Some(apc)) = (bc, coarse_map, apc) {
+            let (cw, ch) = (bc.width(), bc.height());
+            for &(dx, dy) in &coarse_off {
+                put(&bc.data()[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch) * k..][..k], sqf);
             }
-            v.into_iter()
-        })
-        .collect();
+            for &(dx, dy) in &coarse_off {
+                let s = cm[clamp_at(x / 2 + dx, y / 2 + dy, cw, ch)] as usize;
+                put(&apc.data()[s * kp..(s + 1) * kp], 1.0);
+            }
+        }
+    });
 
     // Coarse map upsampled: child (x, y) of coarse texel (x/2, y/2) takes 2 S + (x%2, y%2).
     let up = if has_coarse {

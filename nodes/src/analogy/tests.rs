@@ -344,3 +344,28 @@ fn height_features_give_the_plane_normal_and_no_occlusion_on_a_plane() {
     assert!(flat.data().chunks(5).all(|p| p[4] == 0.0 && p[3] == 1.0));
     assert!(matches!(height_features(&Image::zeros(4, 4, 2), 1.0), Err(AnalogyError::Channels { .. })));
 }
+
+#[test]
+fn a_source_index_survives_the_cache_encoding_and_corrupt_entries_are_errors() {
+    let a = gravel(24);
+    let ap = height_features(&a, 2.0).unwrap();
+    let p = small_params();
+    let idx = prepare_source(&a, &ap, &p.source).unwrap();
+    let mut bytes = Vec::new();
+    idx.encode(&mut bytes);
+    let back = SourceIndex::decode_value(&bytes).unwrap();
+    let back = back.as_any().downcast_ref::<SourceIndex>().unwrap();
+    assert_eq!((back.width(), back.height(), back.levels()), (24, 24, idx.levels()));
+    assert_eq!(back.params(), idx.params());
+    assert_eq!(back.appearance(), idx.appearance());
+    let mut again = Vec::new();
+    back.encode(&mut again);
+    assert_eq!(again, bytes, "encoding is deterministic and complete");
+    let (b, _) = remap(&a, 20, 18, |x, y| ((x + 3) % 24, (y * 2) % 24));
+    assert_eq!(synthesize(back, &b, &p).unwrap(), synthesize(&idx, &b, &p).unwrap());
+    assert!(SourceIndex::decode_value(&bytes[..bytes.len() - 3]).is_err());
+    let mut bad = bytes.clone();
+    let n = bad.len();
+    bad[n - 1] = 0x7f; // the last k-coherence index far outside the level
+    assert!(SourceIndex::decode_value(&bad).is_err());
+}
