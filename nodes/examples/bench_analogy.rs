@@ -154,11 +154,14 @@ fn preview(truth: &Btf, result: &Btf, path: &std::path::Path) {
             return image::Rgb([255, 255, 255]);
         }
         let (tv, rv) = (t.pixel(x, y as usize), r.pixel(x, y as usize));
-        let c = |ch: usize| match panel {
-            0 => byte(tv[ch]),
-            1 => byte(rv[ch]),
-            _ => byte(4.0 * (tv[ch] - rv[ch]).abs()),
-        } as u8;
+        let c = |ch: usize| {
+            let v = match panel {
+                0 => tv[ch],
+                1 => rv[ch],
+                _ => 4.0 * (tv[ch] - rv[ch]).abs(),
+            };
+            byte(v) as u8
+        };
         image::Rgb([c(0), c(1), c(2)])
     });
     img.save(path).unwrap();
