@@ -13,6 +13,7 @@ use super::render::Domain;
 use super::{CrackError, CrackParams, ScaleParams, Site};
 use crate::rng::Rng;
 use crate::Image;
+use rayon::prelude::*;
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
@@ -80,23 +81,34 @@ fn centres(dom: Domain, n: usize, density: &Density, rng: &mut Rng) -> Result<Ve
     let mut dens = Vec::with_capacity(m);
     let max_tries = 256 * m as u64 + 4096;
     let mut tries = 0u64;
+    // Rejection sampling: each try takes three numbers from the stream, so
+    // tries can be drawn in batches and their densities evaluated in
+    // parallel; acceptance then runs in order, as a sequential loop would.
+    let mut batch: Vec<[f64; 3]> = Vec::new();
     while cand.len() < m {
         if tries >= max_tries {
             return Err(CrackError::SparseDensity { accepted: cand.len(), wanted: m, tries });
         }
-        tries += 1;
-        let (u, v) = (rng.f64(), rng.f64());
-        let d = density.at(u, v);
-        if rng.f64() * dmax < d {
-            cand.push([u * w, v * h]);
-            dens.push(d);
+        let want = ((m - cand.len()) as u64 * 2 + 64).min(max_tries - tries) as usize;
+        batch.clear();
+        batch.extend((0..want).map(|_| [rng.f64(), rng.f64(), rng.f64()]));
+        let d: Vec<f64> = batch.par_iter().map(|t| density.at(t[0], t[1])).collect();
+        for (t, d) in batch.iter().zip(d) {
+            if cand.len() == m {
+                break;
+            }
+            tries += 1;
+            if t[2] * dmax < d {
+                cand.push([t[0] * w, t[1] * h]);
+                dens.push(d);
+            }
         }
     }
     let mean = dens.iter().sum::<f64>() / m as f64;
     let r0 = (w * h / (2.0 * 3f64.sqrt() * n as f64)).sqrt();
     let radius: Vec<f64> = dens.iter().map(|&d| r0 * (mean / d).sqrt().clamp(0.5, 2.0)).collect();
-    // Neighbours within r_i + r_j <= 4 r0: a grid of cells of that size.
-    let cell = 4.0 * r0;
+    // Neighbours within r_i + r_j: a grid of cells of at least that size.
+    let cell = 2.0 * radius.iter().fold(0.0f64, |a, &b| a.max(b));
     let (gw, gh) = ((w / cell).floor().max(1.0) as usize, (h / cell).floor().max(1.0) as usize);
     let (cw, ch) = (w / gw as f64, h / gh as f64);
     let mut grid: Vec<Vec<usize>> = vec![Vec::new(); gw * gh];
@@ -105,39 +117,45 @@ fn centres(dom: Domain, n: usize, density: &Density, rng: &mut Rng) -> Result<Ve
         let (cx, cy) = cell_of(p);
         grid[cy * gw + cx].push(i);
     }
-    let mut nbr: Vec<Vec<(usize, f64)>> = vec![Vec::new(); m];
-    for (i, &p) in cand.iter().enumerate() {
-        let (cx, cy) = cell_of(p);
-        let mut seen = Vec::with_capacity(9);
-        for dy in -1i64..=1 {
-            for dx in -1i64..=1 {
-                let (x, y) = (cx as i64 + dx, cy as i64 + dy);
-                let (x, y) = if dom.periodic {
-                    (x.rem_euclid(gw as i64) as usize, y.rem_euclid(gh as i64) as usize)
-                } else if x < 0 || y < 0 || x >= gw as i64 || y >= gh as i64 {
-                    continue;
-                } else {
-                    (x as usize, y as usize)
-                };
-                let c = y * gw + x;
-                if seen.contains(&c) {
-                    continue;
-                }
-                seen.push(c);
-                for &j in &grid[c] {
-                    if j == i {
+    let nbr: Vec<Vec<(usize, f64)>> = (0..m)
+        .into_par_iter()
+        .map(|i| {
+            let p = cand[i];
+            let (cx, cy) = cell_of(p);
+            let mut seen = Vec::with_capacity(9);
+            let mut list = Vec::new();
+            for dy in -1i64..=1 {
+                for dx in -1i64..=1 {
+                    let (x, y) = (cx as i64 + dx, cy as i64 + dy);
+                    let (x, y) = if dom.periodic {
+                        (x.rem_euclid(gw as i64) as usize, y.rem_euclid(gh as i64) as usize)
+                    } else if x < 0 || y < 0 || x >= gw as i64 || y >= gh as i64 {
+                        continue;
+                    } else {
+                        (x as usize, y as usize)
+                    };
+                    let c = y * gw + x;
+                    if seen.contains(&c) {
                         continue;
                     }
-                    let d = dom.dist(p, cand[j]);
-                    let rr = radius[i] + radius[j];
-                    if d < rr {
-                        nbr[i].push((j, (1.0 - d / rr).powi(8)));
+                    seen.push(c);
+                    for &j in &grid[c] {
+                        if j == i {
+                            continue;
+                        }
+                        let rr = radius[i] + radius[j];
+                        let dd = dom.delta(p, cand[j]);
+                        let d2 = dd[0] * dd[0] + dd[1] * dd[1];
+                        if d2 < rr * rr {
+                            list.push((j, (1.0 - d2.sqrt() / rr).powi(8)));
+                        }
                     }
                 }
             }
-        }
-        nbr[i].sort_by_key(|e| e.0);
-    }
+            list.sort_by_key(|e| e.0);
+            list
+        })
+        .collect();
     let mut weight: Vec<f64> = nbr.iter().map(|l| l.iter().map(|e| e.1).sum()).collect();
     let mut alive = vec![true; m];
     let mut heap: BinaryHeap<Entry> = weight.iter().enumerate().map(|(i, &wt)| Entry(wt, i)).collect();

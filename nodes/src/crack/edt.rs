@@ -34,9 +34,14 @@ fn envelope(f: &[f64], lab: &[u32], periodic: bool, out: &mut [f64], out_lab: &m
     s.val.clear();
     s.lab.clear();
     s.z.clear();
-    let shifts: &[i64] = if periodic { &[-1, 0, 1] } else { &[0] };
-    for &k in shifts {
-        for q in 0..n {
+    // Periodic: for outputs in [0, n) the nearest image of a seed lies in
+    // [-n/2, 3n/2), so the seeds of the upper half enter once shifted down,
+    // all once unshifted and those of the lower half once shifted up.
+    let half = n.div_ceil(2);
+    let images: &[(i64, usize, usize)] =
+        if periodic { &[(-1, half, n), (0, 0, n), (1, 0, half)] } else { &[(0, 0, n)] };
+    for &(k, lo, hi) in images {
+        for q in lo..hi {
             let fq = f[q];
             if !fq.is_finite() {
                 continue;
@@ -82,11 +87,24 @@ fn envelope(f: &[f64], lab: &[u32], periodic: bool, out: &mut [f64], out_lab: &m
     }
 }
 
-fn transpose<T: Copy + Send + Sync>(src: &[T], w: usize, h: usize) -> Vec<T> {
-    let mut dst = Vec::with_capacity(src.len());
-    for x in 0..w {
-        dst.extend((0..h).map(|y| src[y * w + x]));
+/// `src` (`h` rows of `w`) transposed, in parallel blocks of output rows;
+/// each block reads short contiguous runs of every input row.
+fn transpose<T: Copy + Send + Sync + Default>(src: &[T], w: usize, h: usize) -> Vec<T> {
+    const B: usize = 16;
+    let mut dst = vec![T::default(); src.len()];
+    if src.is_empty() {
+        return dst;
     }
+    dst.par_chunks_mut(B * h).enumerate().for_each(|(b, block)| {
+        let x0 = b * B;
+        let cols = block.len() / h;
+        for y in 0..h {
+            let row = &src[y * w + x0..y * w + x0 + cols];
+            for (i, &v) in row.iter().enumerate() {
+                block[i * h + y] = v;
+            }
+        }
+    });
     dst
 }
 

@@ -416,15 +416,25 @@ mod tests {
 
     #[test]
     fn fitting_a_generated_pattern_reproduces_its_heights_and_site_count() {
-        // Default-length polylines and point sites (long polylines, length 1,
-        // reach about 0.78: the medial-axis core loses their bends).
-        for (seed, tileable, length) in [(3u64, true, 0.6), (4, false, 0.0), (5, true, 0.6), (6, true, 0.3)] {
+        // Point sites up to polylines as long as the site spacing. Longer
+        // or straighter ones are not reproduced well enough: length 1 at
+        // regularity 0.9 correlates 0.79, and at length 1.5 watershed splits
+        // the long thin cells (about 78 cells for 60 sites) and the
+        // correlation falls to about 0.6.
+        let cases = [
+            (3u64, true, 0.6, 0.5),
+            (4, false, 0.0, 0.5),
+            (5, true, 0.6, 0.5),
+            (6, true, 0.3, 0.5),
+            (3, true, 1.0, 0.5),
+        ];
+        for (seed, tileable, length, regularity) in cases {
             let gp = CrackParams {
                 width: 128,
                 height: 128,
                 seed,
                 tileable,
-                scales: vec![ScaleParams { sites: 60, length, crack_width: 1.5, ..ScaleParams::default() }],
+                scales: vec![ScaleParams { sites: 60, length, regularity, crack_width: 1.5, ..ScaleParams::default() }],
                 ..CrackParams::default()
             };
             let g = generate(&gp, None).unwrap();
@@ -432,8 +442,8 @@ mod tests {
             let again = render(&f.pattern.sites, &f.pattern.params).unwrap();
             let c = corr(g.height.data(), again.data());
             let n = f.pattern.sites.len() as f64;
-            assert!(c >= 0.8, "seed {seed}: correlation {c}");
-            assert!((n - 60.0).abs() <= 6.0, "seed {seed}: {n} sites for 60");
+            assert!(c >= 0.8, "seed {seed} length {length}: correlation {c}");
+            assert!((n - 60.0).abs() <= 6.0, "seed {seed} length {length}: {n} sites for 60");
             assert!((f.correlation - c).abs() < 1e-9);
         }
     }

@@ -28,7 +28,7 @@ pub use distribute::distribute_sites;
 pub use fit::{fit, watershed, CrackFit, FitParams};
 pub use hungarian::{solve_assignment, Assignment};
 pub use morph::{match_sites, morph, morph_sequence, morph_with, Correspondence, MorphParams, ScaleMatch};
-pub use render::render;
+pub use render::{render, render_timed, RenderTimings};
 
 use crate::Image;
 use meso_engine::codec::{Reader, Writer};

@@ -311,7 +311,7 @@ mod tests {
     }
 
     #[test]
-    fn endpoints_are_exact_and_steps_shrink_with_the_step_size() {
+    fn endpoints_are_exact_and_frames_near_them_are_close() {
         let a = pattern(1, 20, 0.0);
         let b = pattern(2, 26, 60.0);
         let mp = MorphParams::default();
@@ -325,17 +325,57 @@ mod tests {
         let near0 = rms(&morph_with(&a, &b, &corr, 1e-4).unwrap().height, &a.height);
         let near1 = rms(&morph_with(&a, &b, &corr, 1.0 - 1e-4).unwrap().height, &b.height);
         assert!(near0 < 0.02 * total && near1 < 0.02 * total, "{near0} {near1} vs {total}");
-        // Continuity: the largest step of a 10-step and a 40-step sequence.
-        let max_step = |steps: usize| {
-            let frames: Vec<_> =
-                (0..=steps).map(|k| morph_with(&a, &b, &corr, k as f64 / steps as f64).unwrap()).collect();
-            frames.windows(2).map(|w| rms(&w[0].height, &w[1].height)).fold(0.0, f64::max)
-        };
-        // A Lipschitz field would give s40 / s10 = 0.25 and a jump between
-        // frames ~1; texel-level label flips near crack junctions sit between.
-        let (s10, s40) = (max_step(10), max_step(40));
-        assert!(s10 < 0.5 * total, "10-step max {s10} vs endpoints {total}");
-        assert!(s40 < 0.7 * s10, "finer steps must change less: {s40} vs {s10}");
+    }
+
+    /// The largest RMS height change between consecutive frames.
+    fn max_step(frames: &[crate::Image]) -> f64 {
+        frames.windows(2).map(|w| rms(&w[0], &w[1])).fold(0.0, f64::max)
+    }
+
+    /// Heights of the `n`-step sequence; with `pop`, fading sites jump
+    /// between absent and present at presence 1/2 instead of fading.
+    fn sequence(a: &CrackPattern, b: &CrackPattern, corr: &Correspondence, n: usize, pop: bool) -> Vec<crate::Image> {
+        (0..=n)
+            .map(|k| {
+                let f = morph_with(a, b, corr, k as f64 / n as f64).unwrap();
+                if !pop {
+                    return f.height;
+                }
+                let sites: Vec<Site> = f
+                    .sites
+                    .iter()
+                    .map(|s| Site { presence: if s.presence >= 0.5 { 1.0 } else { 0.0 }, ..s.clone() })
+                    .collect();
+                render(&sites, &f.params).unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn per_step_change_is_bounded_and_a_popping_morph_breaks_the_bound() {
+        // Matched sites only: the per-step RMS change is at most C / N of the
+        // endpoint difference (measured 2.5 / N to 3.0 / N for N = 8..32).
+        let (a, b) = (pattern(1, 20, 0.0), pattern(2, 20, 60.0));
+        let corr = match_sites(&a, &b, &MorphParams::default()).unwrap();
+        let total = rms(&a.height, &b.height);
+        for n in [8, 16, 32] {
+            let s = max_step(&sequence(&a, &b, &corr, n, false));
+            assert!(s <= 4.0 * total / n as f64, "{n} steps: largest step {s} vs endpoints {total}");
+        }
+        // Six sites fade in: cells of fading sites carve the full sites'
+        // cracks at their texel borders, which flip as the borders move, so
+        // the bound is C / sqrt(N) (measured 1.0 / sqrt(N)). A morph whose
+        // sites pop in at t = 1/2 breaks it by far.
+        let b = pattern(2, 26, 60.0);
+        let corr = match_sites(&a, &b, &MorphParams::default()).unwrap();
+        let total = rms(&a.height, &b.height);
+        let bound = |n: usize| 1.5 * total / (n as f64).sqrt();
+        for n in [8, 16, 32] {
+            let s = max_step(&sequence(&a, &b, &corr, n, false));
+            assert!(s <= bound(n), "{n} steps: largest step {s} vs endpoints {total}");
+        }
+        let popping = max_step(&sequence(&a, &b, &corr, 32, true));
+        assert!(popping > 1.5 * bound(32), "popping morph: largest step {popping} vs bound {}", bound(32));
     }
 
     #[test]
@@ -369,6 +409,32 @@ mod tests {
         c.params.width = 32;
         assert!(matches!(match_sites(&a, &c, &MorphParams::default()), Err(CrackError::Mismatch { .. })));
         assert!(matches!(morph(&a, &b, 1.5, &MorphParams::default()), Err(CrackError::Param { .. })));
+    }
+
+    #[test]
+    fn coincident_and_zero_length_sites_huge_counts_and_thread_independence() {
+        // Coincident sites and zero-length polylines match, fade and render finitely.
+        let mut a = pattern(8, 6, 0.0);
+        a.sites.push(a.sites[0].clone());
+        a.sites.push(Site::new(0, vec![[20.0, 20.0], [20.0, 20.0]]));
+        a.height = render(&a.sites, &a.params).unwrap();
+        let b = pattern(9, 4, 0.0);
+        let corr = match_sites(&a, &b, &MorphParams::default()).unwrap();
+        assert_eq!((corr.scales[0].pairs.len(), corr.scales[0].a_only.len()), (4, 4));
+        let run = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| morph_with(&a, &b, &corr, 0.4).unwrap())
+        };
+        let (one, two) = (run(1), run(2));
+        assert!(one.height.find_non_finite().is_none());
+        assert_eq!(one, two, "fading frames do not depend on the thread count");
+        // Too many site pairs to match: a budget error before any cost is computed.
+        let many = |n: usize| CrackPattern {
+            sites: (0..n).map(|i| Site::new(0, vec![[(i % 64) as f64, (i / 64 % 64) as f64]])).collect(),
+            ..pattern(1, 0, 0.0)
+        };
+        let err = match_sites(&many(6000), &many(6000), &MorphParams::default());
+        assert!(matches!(err, Err(CrackError::Budget { .. })), "{err:?}");
     }
 
     #[test]

@@ -1,26 +1,53 @@
 //! Rendering sites into a crack height field (§9.2.2): per scale, rasterize
-//! the polylines as labelled seeds, compute the generalized Voronoi diagram
-//! by an exact distance transform, find the cell borders, give each border a
-//! depth from the distance between the two sites' centres and draw a
-//! depth-dependent Gaussian profile around it; then blur each scale and sum
-//! the scales with their factors.
+//! the polylines once as labelled seeds, compute the generalized Voronoi
+//! diagram by an exact, linear-time distance transform with labels, collect
+//! the cell adjacency, give each pair of neighbouring cells a crack depth from
+//! the distance between the two sites' centres and draw a depth-dependent
+//! Gaussian profile around their border; then blur each scale (separable
+//! Gaussian) and sum the scales with their factors. Every stage runs over
+//! rows in parallel, each output texel computed by one thread from inputs
+//! fixed before the stage, so results do not depend on the thread count.
 //!
 //! The profile is drawn with sub-texel accuracy: the distance of a texel to
 //! the border between sites `a` and `c` is estimated to first order as
 //! `|F_a - F_c| / |grad F_a - grad F_c|`, where `F` is the exact distance to
 //! the polyline (for a site with power weight `w`, `sqrt(d^2 + w)`); for two
 //! point sites this is exact on the line through them, with a second-order
-//! error elsewhere.
+//! error elsewhere. Since the profile is a continuous function of the site
+//! geometry (only the choice of candidate neighbours is discrete), moving
+//! sites change the field continuously.
 
 use super::edt::{edt, NONE};
 use super::{check_sites, CrackError, CrackParams, ScaleParams, Site};
 use crate::Image;
 use rayon::prelude::*;
+use std::time::Instant;
+
+/// A polyline segment `a + t u`, `t` in `[0, 1]`, with `inv = 1 / |u|^2`
+/// (0 for a degenerate segment, whose nearest point is then `a`).
+struct Seg {
+    a: [f64; 2],
+    u: [f64; 2],
+    inv: f64,
+}
+
+impl Seg {
+    fn new(a: [f64; 2], b: [f64; 2]) -> Self {
+        let u = [b[0] - a[0], b[1] - a[1]];
+        let l2 = u[0] * u[0] + u[1] * u[1];
+        Seg { a, u, inv: if l2 <= 1e-24 { 0.0 } else { 1.0 / l2 } }
+    }
+}
 
 /// Geometry of one site prepared for rendering.
 struct Prep {
     points: Vec<[f64; 2]>,
+    /// At least one (a point site is one degenerate segment).
+    segs: Vec<Seg>,
     cog: [f64; 2],
+    /// Bounding box of the polyline relative to `cog`.
+    lo: [f64; 2],
+    hi: [f64; 2],
     presence: f64,
     /// Power weight of the site's seeds: 0 for fully present sites.
     weight: f64,
@@ -33,16 +60,32 @@ pub(crate) struct Domain {
     pub periodic: bool,
 }
 
+/// `d` wrapped to `[-n/2, n/2]` (the nearest periodic image); the common
+/// case of a coordinate within one period avoids a division.
+fn wrap(d: f64, n: f64) -> f64 {
+    let a = d.abs();
+    if a <= 0.5 * n {
+        d
+    } else if a <= 1.5 * n {
+        if d > 0.0 {
+            d - n
+        } else {
+            d + n
+        }
+    } else {
+        d - (d / n).round() * n
+    }
+}
+
 impl Domain {
     /// `p - q`, wrapped to the nearest periodic image when periodic.
     pub fn delta(&self, p: [f64; 2], q: [f64; 2]) -> [f64; 2] {
-        let mut d = [p[0] - q[0], p[1] - q[1]];
+        let d = [p[0] - q[0], p[1] - q[1]];
         if self.periodic {
-            let (w, h) = (self.w as f64, self.h as f64);
-            d[0] -= (d[0] / w).round() * w;
-            d[1] -= (d[1] / h).round() * h;
+            [wrap(d[0], self.w as f64), wrap(d[1], self.h as f64)]
+        } else {
+            d
         }
-        d
     }
     pub fn dist(&self, p: [f64; 2], q: [f64; 2]) -> f64 {
         let d = self.delta(p, q);
@@ -68,20 +111,20 @@ fn polyline_distance(dom: &Domain, p: [f64; 2], s: &Prep) -> (f64, [f64; 2]) {
     let d = dom.delta(p, s.cog);
     let p = [s.cog[0] + d[0], s.cog[1] + d[1]];
     let mut best = (f64::INFINITY, [0.0, 0.0]);
-    let segs = s.points.len().max(2) - 1;
-    for i in 0..segs {
-        let a = s.points[i];
-        let b = s.points[(i + 1).min(s.points.len() - 1)];
-        let q = nearest_on_segment(p, a, b);
-        let v = [p[0] - q[0], p[1] - q[1]];
-        let l = (v[0] * v[0] + v[1] * v[1]).sqrt();
-        if l < best.0 {
-            best = (l, v);
+    for g in &s.segs {
+        let r = [p[0] - g.a[0], p[1] - g.a[1]];
+        let t = ((r[0] * g.u[0] + r[1] * g.u[1]) * g.inv).clamp(0.0, 1.0);
+        let v = [r[0] - t * g.u[0], r[1] - t * g.u[1]];
+        let l2 = v[0] * v[0] + v[1] * v[1];
+        if l2 < best.0 {
+            best = (l2, v);
         }
     }
-    let (l, v) = best;
+    let (l2, v) = best;
+    let l = l2.sqrt();
     if l > 1e-12 {
-        (l, [v[0] / l, v[1] / l])
+        let inv = 1.0 / l;
+        (l, [v[0] * inv, v[1] * inv])
     } else {
         (0.0, [0.0, 0.0])
     }
@@ -139,15 +182,31 @@ fn rasterize(dom: &Domain, s: &Prep, id: u32, f: &mut [f64], lab: &mut [u32], ke
     }
 }
 
-/// Separable Gaussian filter (radius 3 sigma), periodic or edge-clamped.
+/// Seeds of the sites `ids` (indices into `prep`, used as labels) as the
+/// weights and labels of the distance transform.
+fn seeds(dom: &Domain, prep: &[Prep], ids: impl Iterator<Item = usize>) -> (Vec<f64>, Vec<u32>) {
+    let n = dom.w * dom.h;
+    let mut f = vec![f64::INFINITY; n];
+    let mut lab = vec![NONE; n];
+    let mut key = vec![f64::INFINITY; n];
+    for i in ids {
+        rasterize(dom, &prep[i], i as u32, &mut f, &mut lab, &mut key);
+    }
+    (f, lab)
+}
+
+/// Separable Gaussian filter (radius 3 sigma), periodic or edge-clamped: a
+/// row pass over a padded copy of each row, then a column pass that adds
+/// whole weighted rows (contiguous, so it vectorizes). Both passes sum in a
+/// fixed order, so the result does not depend on the thread count.
 pub(crate) fn gaussian_blur(data: &mut [f32], w: usize, h: usize, sigma: f64, periodic: bool) {
-    if sigma <= 0.0 {
+    if sigma <= 0.0 || data.is_empty() {
         return;
     }
     let r = (3.0 * sigma).ceil() as i64;
     let k: Vec<f64> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp()).collect();
     let norm: f64 = k.iter().sum();
-    let k: Vec<f64> = k.iter().map(|v| v / norm).collect();
+    let k: Vec<f32> = k.iter().map(|v| (v / norm) as f32).collect();
     let idx = |i: i64, n: usize| -> usize {
         if periodic {
             i.rem_euclid(n as i64) as usize
@@ -156,22 +215,20 @@ pub(crate) fn gaussian_blur(data: &mut [f32], w: usize, h: usize, sigma: f64, pe
         }
     };
     let mut tmp = vec![0.0f32; data.len()];
-    tmp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, o) in row.iter_mut().enumerate() {
-            let mut acc = 0.0f64;
-            for (t, kv) in k.iter().enumerate() {
-                acc += kv * data[y * w + idx(x as i64 + t as i64 - r, w)] as f64;
-            }
-            *o = acc as f32;
+    tmp.par_chunks_mut(w).zip(data.par_chunks(w)).for_each_init(Vec::new, |pad: &mut Vec<f32>, (out, row)| {
+        pad.clear();
+        pad.extend((-r..w as i64 + r).map(|i| row[idx(i, w)]));
+        for (x, o) in out.iter_mut().enumerate() {
+            *o = k.iter().zip(&pad[x..]).map(|(kv, v)| kv * v).sum();
         }
     });
-    data.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, o) in row.iter_mut().enumerate() {
-            let mut acc = 0.0f64;
-            for (t, kv) in k.iter().enumerate() {
-                acc += kv * tmp[idx(y as i64 + t as i64 - r, h) * w + x] as f64;
+    data.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+        out.fill(0.0);
+        for (t, &kv) in k.iter().enumerate() {
+            let src = &tmp[idx(y as i64 + t as i64 - r, h) * w..][..w];
+            for (o, &v) in out.iter_mut().zip(src) {
+                *o += kv * v;
             }
-            *o = acc as f32;
         }
     });
 }
@@ -184,14 +241,162 @@ pub fn crack_depth(cog_dist: f64, spacing: f64, sp: &ScaleParams) -> (f64, f64) 
     (rel.powf(sp.depth_exponent), sp.crack_width * (0.5 + 0.5 * rel))
 }
 
+/// The cell adjacency of a label image (4-neighbours), as sorted neighbour
+/// lists: the neighbours of cell `a` are `list[start[a]..start[a + 1]]`.
+fn adjacency(dom: &Domain, cells: &[u32], count: usize) -> (Vec<usize>, Vec<u32>) {
+    let (w, h) = (dom.w, dom.h);
+    let rows: Vec<Vec<(u32, u32)>> = (0..h)
+        .into_par_iter()
+        .map(|y| {
+            let mut pairs = Vec::new();
+            let row = &cells[y * w..(y + 1) * w];
+            let below = if y + 1 < h {
+                Some(&cells[(y + 1) * w..(y + 2) * w])
+            } else if dom.periodic {
+                Some(&cells[..w])
+            } else {
+                None
+            };
+            let mut add = |a: u32, b: u32| {
+                if a != b && a != NONE && b != NONE {
+                    pairs.push((a.min(b), a.max(b)));
+                }
+            };
+            for x in 0..w {
+                if x + 1 < w {
+                    add(row[x], row[x + 1]);
+                } else if dom.periodic {
+                    add(row[x], row[0]);
+                }
+                if let Some(b) = below {
+                    add(row[x], b[x]);
+                }
+            }
+            pairs.sort_unstable();
+            pairs.dedup();
+            pairs
+        })
+        .collect();
+    let mut pairs: Vec<(u32, u32)> = rows.into_iter().flatten().flat_map(|(a, b)| [(a, b), (b, a)]).collect();
+    pairs.sort_unstable();
+    pairs.dedup();
+    let mut start = vec![0usize; count + 1];
+    for &(a, _) in &pairs {
+        start[a as usize + 1] += 1;
+    }
+    for i in 0..count {
+        start[i + 1] += start[i];
+    }
+    (start, pairs.into_iter().map(|p| p.1).collect())
+}
+
+/// Neighbours and neighbours' neighbours of every cell (without the cell),
+/// in the layout of [`adjacency`]. The profile takes its candidate cracks
+/// from this two-ring: a cell entering it is so far away that its term is
+/// zero, whereas entering the one-ring (a Voronoi edge flip) happens right
+/// at a crack junction, where a one-ring profile would jump.
+fn ring2((start, list): (Vec<usize>, Vec<u32>)) -> (Vec<usize>, Vec<u32>) {
+    let n = start.len() - 1;
+    let lists: Vec<Vec<u32>> = (0..n)
+        .into_par_iter()
+        .map(|a| {
+            let mut r: Vec<u32> = list[start[a]..start[a + 1]].to_vec();
+            for &b in &list[start[a]..start[a + 1]] {
+                r.extend(list[start[b as usize]..start[b as usize + 1]].iter().filter(|&&c| c as usize != a));
+            }
+            r.sort_unstable();
+            r.dedup();
+            r
+        })
+        .collect();
+    let mut s2 = vec![0usize; n + 1];
+    for (a, r) in lists.iter().enumerate() {
+        s2[a + 1] = s2[a] + r.len();
+    }
+    (s2, lists.into_iter().flatten().collect())
+}
+
+/// The largest distance from a texel centre to the nearest of the sites
+/// `full` (exact polyline distances, the candidates being the texel's
+/// Voronoi cell and its neighbours): a continuous function of the sites.
+fn covering_radius(dom: &Domain, prep: &[Prep], full: &[usize]) -> f64 {
+    let (f, lab) = seeds(dom, prep, full.iter().copied());
+    let cells = edt(dom.w, dom.h, &f, &lab, dom.periodic).label;
+    let (start, list) = adjacency(dom, &cells, prep.len());
+    (0..dom.h)
+        .into_par_iter()
+        .map(|y| {
+            let mut worst = 0.0f64;
+            for x in 0..dom.w {
+                let a = cells[y * dom.w + x] as usize;
+                let p = [x as f64 + 0.5, y as f64 + 0.5];
+                let mut d = polyline_distance(dom, p, &prep[a]).0;
+                for &c in &list[start[a]..start[a + 1]] {
+                    d = d.min(polyline_distance(dom, p, &prep[c as usize]).0);
+                }
+                worst = worst.max(d);
+            }
+            worst
+        })
+        .reduce(|| 0.0, f64::max)
+}
+
+/// Wall-clock milliseconds spent in the stages of [`render_timed`], summed over scales.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RenderTimings {
+    /// Power weights of fading sites (only when some `presence < 1`).
+    pub fade: f64,
+    /// Polylines to labelled seed texels.
+    pub rasterize: f64,
+    /// Labelled distance transform (the generalized Voronoi cells).
+    pub voronoi: f64,
+    /// Cell adjacency and per-pair crack depth and width.
+    pub adjacency: f64,
+    /// Gaussian crack profiles.
+    pub profile: f64,
+    /// Per-scale Gaussian filter.
+    pub blur: f64,
+    /// Weighted sum of the scales.
+    pub sum: f64,
+}
+
+fn lap(t: &mut Instant) -> f64 {
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    *t = Instant::now();
+    ms
+}
+
+/// One crack between a cell and its neighbour `c`.
+struct Edge {
+    c: u32,
+    /// Depth times the smaller presence of the two sites.
+    depth: f64,
+    sigma: f64,
+}
+
 /// The height field of one scale's sites (before blur and amount).
-pub(crate) fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams) -> Vec<f32> {
+fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut RenderTimings) -> Vec<f32> {
     let (w, h) = (dom.w, dom.h);
     let n = w * h;
+    let mut clock = Instant::now();
     let mut prep: Vec<Prep> = sites
         .iter()
         .filter(|s| s.presence > 0.0)
-        .map(|s| Prep { points: s.points.clone(), cog: s.cog(), presence: s.presence, weight: 0.0 })
+        .map(|s| {
+            let cog = s.cog();
+            let (mut lo, mut hi) = ([0.0f64; 2], [0.0f64; 2]);
+            for q in &s.points {
+                let r = [q[0] - cog[0], q[1] - cog[1]];
+                lo = [lo[0].min(r[0]), lo[1].min(r[1])];
+                hi = [hi[0].max(r[0]), hi[1].max(r[1])];
+            }
+            let segs = if s.points.len() == 1 {
+                vec![Seg::new(s.points[0], s.points[0])]
+            } else {
+                s.points.windows(2).map(|q| Seg::new(q[0], q[1])).collect()
+            };
+            Prep { points: s.points.clone(), segs, cog, lo, hi, presence: s.presence, weight: 0.0 }
+        })
         .collect();
     let total_presence: f64 = prep.iter().map(|p| p.presence).sum();
     if prep.is_empty() || total_presence <= 0.0 {
@@ -200,96 +405,48 @@ pub(crate) fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams) -> Ve
     let spacing = ((w * h) as f64 / total_presence).sqrt();
 
     // Fading sites get a power weight ((1 - presence) R)^2 with R beyond the
-    // largest distance to a fully present site: at presence 0 their cells are
-    // empty, and they grow continuously with presence.
+    // largest distance to a fully present site (plus two texels for the
+    // seeds' rasterization): at presence 0 their cells are empty, and they
+    // grow continuously with presence. R is continuous in the sites too.
     if prep.iter().any(|p| p.presence < 1.0) {
-        let mut f = vec![f64::INFINITY; n];
-        let mut lab = vec![NONE; n];
-        let mut key = vec![f64::INFINITY; n];
-        let mut full = 0;
-        for (i, p) in prep.iter().enumerate().filter(|(_, p)| p.presence >= 1.0) {
-            rasterize(&dom, p, i as u32, &mut f, &mut lab, &mut key);
-            full += 1;
-        }
-        let r = if full > 0 {
-            let e = edt(w, h, &f, &lab, dom.periodic);
-            e.d2.iter().fold(0.0f64, |a, &b| a.max(b)).sqrt() + 1.0
+        let full: Vec<usize> = (0..prep.len()).filter(|&i| prep[i].presence >= 1.0).collect();
+        let r = if full.is_empty() {
+            ((w * w + h * h) as f64).sqrt() + 2.0
         } else {
-            ((w * w + h * h) as f64).sqrt() + 1.0
+            covering_radius(&dom, &prep, &full) + 2.0
         };
         for p in &mut prep {
             p.weight = ((1.0 - p.presence.min(1.0)) * r).powi(2);
         }
+        times.fade += lap(&mut clock);
     }
 
-    let mut f = vec![f64::INFINITY; n];
-    let mut lab = vec![NONE; n];
-    let mut key = vec![f64::INFINITY; n];
-    for (i, p) in prep.iter().enumerate() {
-        rasterize(&dom, p, i as u32, &mut f, &mut lab, &mut key);
-    }
+    let (f, lab) = seeds(&dom, &prep, 0..prep.len());
+    times.rasterize += lap(&mut clock);
     let cells = edt(w, h, &f, &lab, dom.periodic).label;
+    times.voronoi += lap(&mut clock);
 
-    // Border texels (a 4-neighbour belongs to another cell) and the cell
-    // adjacency, collected row by row in order, then sorted.
-    type RowScan = (Vec<bool>, Vec<(u32, u32)>);
-    let rows: Vec<RowScan> = (0..h)
-        .into_par_iter()
-        .map(|y| {
-            let mut is_border = vec![false; w];
-            let mut pairs = Vec::new();
-            for (x, b) in is_border.iter_mut().enumerate() {
-                let me = cells[y * w + x];
-                let nbs = [
-                    (x as i64 + 1, y as i64),
-                    (x as i64, y as i64 + 1),
-                    (x as i64 - 1, y as i64),
-                    (x as i64, y as i64 - 1),
-                ];
-                for (nx, ny) in nbs {
-                    let (nx, ny) = if dom.periodic {
-                        (nx.rem_euclid(w as i64), ny.rem_euclid(h as i64))
-                    } else if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
-                        continue;
-                    } else {
-                        (nx, ny)
-                    };
-                    let l = cells[ny as usize * w + nx as usize];
-                    if l != me {
-                        *b = true;
-                        pairs.push((me, l));
-                    }
-                }
-            }
-            pairs.sort_unstable();
-            pairs.dedup();
-            (is_border, pairs)
+    let (start, list) = ring2(adjacency(&dom, &cells, prep.len()));
+    let edges: Vec<Edge> = (0..prep.len())
+        .flat_map(|a| list[start[a]..start[a + 1]].iter().map(move |&c| (a, c)))
+        .map(|(a, c)| {
+            let (sa, sc) = (&prep[a], &prep[c as usize]);
+            let (depth, sigma) = crack_depth(dom.dist(sa.cog, sc.cog), spacing, sp);
+            Edge { c, depth: depth * sa.presence.min(sc.presence), sigma }
         })
         .collect();
-    let mut pairs: Vec<(u32, u32)> = rows.iter().flat_map(|r| r.1.iter().copied()).collect();
-    pairs.sort_unstable();
-    pairs.dedup();
-    let mut adj_start = vec![0usize; prep.len() + 1];
-    for &(a, _) in &pairs {
-        adj_start[a as usize + 1] += 1;
-    }
-    for i in 0..prep.len() {
-        adj_start[i + 1] += adj_start[i];
-    }
-    let bf: Vec<f64> = rows.iter().flat_map(|r| r.0.iter().map(|&b| if b { 0.0 } else { f64::INFINITY })).collect();
-    let bl = vec![0u32; n];
-    let border = edt(w, h, &bf, &bl, dom.periodic);
+    times.adjacency += lap(&mut clock);
 
-    // Each texel takes the deepest profile over the cracks of its own cell
-    // (a minimum of continuous functions, so no seams where the nearest crack
-    // changes inside a cell).
-    let cutoff = 3.0 * crack_depth(3.0 * spacing, spacing, sp).1 + 2.0;
+    // Each texel takes the deepest profile over the candidate cracks of its
+    // own cell (a minimum of continuous functions, so no seams where the
+    // nearest crack changes inside a cell). A neighbour is skipped without its polyline
+    // distance when a lower bound from its bounding box puts the texel
+    // beyond 3 sigma (`|grad F_a - grad F_c| <= 2`).
     let mut out = vec![0.0f32; n];
     out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
         for (x, o) in row.iter_mut().enumerate() {
-            let j = y * w + x;
-            let a = cells[j];
-            if a == NONE || border.d2[j].sqrt() > cutoff {
+            let a = cells[y * w + x];
+            if a == NONE {
                 continue;
             }
             let sa = &prep[a as usize];
@@ -298,25 +455,34 @@ pub(crate) fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams) -> Ve
             let fa = (da * da + sa.weight).sqrt();
             let ka = if fa > 0.0 { da / fa } else { 1.0 };
             let mut best = 0.0f64;
-            for &(_, c) in &pairs[adj_start[a as usize]..adj_start[a as usize + 1]] {
-                let sc = &prep[c as usize];
+            for e in &edges[start[a as usize]..start[a as usize + 1]] {
+                let sc = &prep[e.c as usize];
+                // Skip when the distance to the site's bounding box already
+                // gives sqrt(d_c^2 + w_c) > fa + 6 sigma.
+                let lim = fa + 6.0 * e.sigma;
+                let dd = dom.delta(p, sc.cog);
+                let ex = (sc.lo[0] - dd[0]).max(dd[0] - sc.hi[0]).max(0.0);
+                let ey = (sc.lo[1] - dd[1]).max(dd[1] - sc.hi[1]).max(0.0);
+                if ex * ex + ey * ey + sc.weight > lim * lim {
+                    continue;
+                }
                 let (dc, gc) = polyline_distance(&dom, p, sc);
                 let fc = (dc * dc + sc.weight).sqrt();
                 let kc = if fc > 0.0 { dc / fc } else { 1.0 };
                 let g = [ga[0] * ka - gc[0] * kc, ga[1] * ka - gc[1] * kc];
                 let gn = (g[0] * g[0] + g[1] * g[1]).sqrt().max(0.5);
                 let s = (fa - fc).abs() / gn;
-                let (depth, sigma) = crack_depth(dom.dist(sa.cog, sc.cog), spacing, sp);
-                if s > 3.0 * sigma {
+                if s > 3.0 * e.sigma {
                     continue;
                 }
-                let depth = depth * sa.presence.min(sc.presence);
-                best = best.min(-depth * (-s * s / (2.0 * sigma * sigma)).exp());
+                best = best.min(-e.depth * (-s * s / (2.0 * e.sigma * e.sigma)).exp());
             }
             *o = best as f32;
         }
     });
+    times.profile += lap(&mut clock);
     gaussian_blur(&mut out, w, h, sp.blur, dom.periodic);
+    times.blur += lap(&mut clock);
     out
 }
 
@@ -324,18 +490,24 @@ pub(crate) fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams) -> Ve
 /// over scales of `amount * blur(scale)`. Sites are checked (finite, non-empty,
 /// scale in range). Scales are rendered one after the other, each in parallel.
 pub fn render(sites: &[Site], params: &CrackParams) -> Result<Image, CrackError> {
+    render_timed(sites, params).map(|r| r.0)
+}
+
+/// [`render`] with the time spent in each stage (for the benchmark).
+pub fn render_timed(sites: &[Site], params: &CrackParams) -> Result<(Image, RenderTimings), CrackError> {
     params.validate()?;
     check_sites(sites, params.scales.len())?;
     let dom = Domain { w: params.width, h: params.height, periodic: params.tileable };
+    let mut times = RenderTimings::default();
     let mut acc = vec![0.0f32; params.width * params.height];
     for (k, sp) in params.scales.iter().enumerate() {
         let mine: Vec<&Site> = sites.iter().filter(|s| s.scale == k).collect();
-        let hs = render_scale(dom, &mine, sp);
-        for (a, v) in acc.iter_mut().zip(&hs) {
-            *a += (sp.amount * *v as f64) as f32;
-        }
+        let hs = render_scale(dom, &mine, sp, &mut times);
+        let clock = Instant::now();
+        acc.par_iter_mut().zip(&hs).for_each(|(a, v)| *a += (sp.amount * *v as f64) as f32);
+        times.sum += clock.elapsed().as_secs_f64() * 1e3;
     }
-    Ok(Image::from_data(params.width, params.height, 1, acc).with_names(["height"]))
+    Ok((Image::from_data(params.width, params.height, 1, acc).with_names(["height"]), times))
 }
 
 #[cfg(test)]
