@@ -27,7 +27,7 @@ pub struct Crack;
 
 impl Node for Crack {
     const KIND: &'static str = "Crack";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Generate a procedural leather crack pattern (generalized Voronoi of polyline sites)";
     const INPUTS: &'static [Port] =
         &[Port::new("density", &["Image"], "site density (any size); default Perlin turbulence").optional()];
@@ -58,7 +58,7 @@ pub struct CrackMorphParams {
 
 impl Node for CrackMorph {
     const KIND: &'static str = "CrackMorph";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Morph between two crack patterns (Hungarian site correspondence) at t in [0, 1]";
     const INPUTS: &'static [Port] = &[
         Port::new("from", &["CrackPattern"], "pattern at t = 0"),
@@ -86,7 +86,7 @@ pub struct CrackFit;
 
 impl Node for CrackFit {
     const KIND: &'static str = "CrackFit";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Fit a crack pattern to a height map (watershed cells, medial-axis polyline sites)";
     const INPUTS: &'static [Port] = &[Port::new("heightmap", &["Image"], "a height map (first channel)")];
     const OUTPUTS: &'static [Port] = &[
