@@ -31,7 +31,8 @@ fn recipe(weights: &str) -> String {
              \"{name}_dense\": Synth(heightmap: \"{name}_cracks.height\", width: 128, height: 128, depth: 2.0, brdf: {brdf}, {samp}, fast_shadows: true),
              \"{name}\": Factorize(btf: \"{name}_dense\", method: Global(rank: Fixed(8)), seed: 1),
              \"{name}_features\": BtfFeatures(btf: \"{name}_dense\", method: Pca(components: 16)),
-             \"{name}_map\": Analogy(source: \"{name}_cracks.height\", appearance: \"{name}_features\", target: \"common.height\", feature_weight: 16.0, kappa: 0.0),\n",
+             \"{name}_source\": AnalogySource(feature: \"{name}_cracks.height\", appearance: \"{name}_features\"),
+             \"{name}_map\": Analogy(source: \"{name}_source\", target: \"common.height\", feature_weight: 16.0, kappa: 0.0),\n",
             c = crack(seed, sites)
         );
     }
