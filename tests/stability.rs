@@ -766,3 +766,82 @@ fn decorrelation_round_trips_hdr_colours_and_refuses_grey_for_rgb_models() {
         assert_eq!(decorrelate(&grey, model).unwrap_err(), DecorrelateError::NeedsRgb { model, channels: 1 });
     }
 }
+
+/// `CrackMorph` and `CrackFit` on degenerate patterns: a morph between no
+/// sites and some (every site fades in), a pattern morphed with itself
+/// (the same field at every t), t outside [0, 1]; fitting a flat, a
+/// constant-slope and a non-finite height map. Finite, deterministic
+/// results or a clear error.
+#[test]
+fn crack_morph_and_fit_of_empty_identical_and_flat_patterns() {
+    use meso::nodes::crack::{fit, generate, morph, CrackError, CrackParams, FitParams, MorphParams, ScaleParams};
+    let params = |sites: usize, seed: u64| CrackParams {
+        width: 32,
+        height: 24,
+        seed,
+        scales: vec![ScaleParams { sites, ..ScaleParams::default() }],
+        ..CrackParams::default()
+    };
+    let none = generate(&params(0, 1), None).unwrap();
+    let some = generate(&params(12, 2), None).unwrap();
+    let mp = MorphParams::default();
+    for t in [0.0, 0.25, 0.5, 1.0] {
+        let a = with_threads(1, || morph(&none, &some, t, &mp)).unwrap_or_else(|e| panic!("t = {t}: {e}"));
+        let b = with_threads(2, || morph(&none, &some, t, &mp)).unwrap();
+        assert_eq!(bits(a.height.data()), bits(b.height.data()), "t = {t}: another field at 2 threads");
+        assert!(a.height.data().iter().all(|h| h.is_finite()), "t = {t}: non-finite height");
+        let same = morph(&some, &some, t, &mp).unwrap();
+        let diff = rel_rms(same.height.data(), some.height.data());
+        assert!(diff < 1e-6, "t = {t}: a pattern morphed with itself moved by {diff}");
+    }
+    assert_eq!(bits(morph(&none, &some, 0.0, &mp).unwrap().height.data()), bits(none.height.data()));
+    assert_eq!(bits(morph(&none, &some, 1.0, &mp).unwrap().height.data()), bits(some.height.data()));
+    for t in [-0.5, 1.5, f64::NAN] {
+        assert!(morph(&none, &some, t, &mp).is_err(), "t = {t} accepted");
+    }
+
+    let fp = FitParams::default();
+    let flat = meso::nodes::Image::from_data(32, 24, 1, vec![0.0; 32 * 24]);
+    let slope = meso::nodes::Image::from_data(32, 24, 1, (0..32 * 24).map(|j| (j % 32) as f32 * 0.01).collect());
+    for (name, img) in [("flat", &flat), ("slope", &slope)] {
+        match fit(img, &fp) {
+            Ok(f) => {
+                assert!(f.correlation.is_finite(), "{name}: correlation {}", f.correlation);
+                assert!(f.pattern.height.data().iter().all(|h| h.is_finite()), "{name}: non-finite fitted field");
+                let again = fit(img, &fp).unwrap();
+                assert_eq!(
+                    bits(f.pattern.height.data()),
+                    bits(again.pattern.height.data()),
+                    "{name}: not deterministic"
+                );
+            }
+            Err(e) => assert!(!e.to_string().is_empty(), "{name}"),
+        }
+    }
+    let mut nan = flat.clone();
+    nan.data_mut()[40] = f32::NAN;
+    assert!(matches!(fit(&nan, &fp), Err(CrackError::NonFinite { index: 40, .. })));
+}
+
+/// `ApplyMap` edges: the identity map returns the source bit for bit, a map
+/// to a smaller target gathers, and a source of the wrong size is refused
+/// with a clear error rather than read out of bounds.
+#[test]
+fn coordinate_maps_identity_smaller_targets_and_wrong_sources() {
+    use meso::nodes::analogy::{apply_to_btf, apply_to_image, CoordMap};
+    let img = pattern(6, 4, |x, y| (x * 10 + y) as f32);
+    let id = CoordMap::identity(6, 4);
+    assert_eq!(apply_to_image(&id, &img).unwrap(), img);
+    // a 2x1 target reading texels (5, 3) and (0, 0)
+    let small = CoordMap::new(2, 1, 6, 4, vec![5, 3, 0, 0]);
+    let out = apply_to_image(&small, &img).unwrap();
+    assert_eq!(out.data(), &[53.0, 0.0]);
+    let wrong = pattern(5, 4, |_, _| 1.0);
+    let err = apply_to_image(&id, &wrong).unwrap_err();
+    assert!(!err.to_string().is_empty());
+    let (v, _) = samplings();
+    let btf = btf_sized(3, 3, 1, &v, |_, _, _, _| 0.5);
+    assert!(apply_to_btf(&id, &btf).is_err(), "a 3x3 BTF through a 6x4 map");
+    let same = apply_to_btf(&CoordMap::identity(3, 3), &btf).unwrap();
+    assert_eq!(bits(same.channel(0)), bits(btf.channel(0)));
+}
