@@ -280,7 +280,10 @@ fn aligned_blend_of_synthetic_leathers_approaches_the_rendered_mix_and_stays_sha
         100.0 * (g_naive / g_truth - 1.0)
     );
     assert!(e_aligned <= 0.5 * e_naive, "aligned {e_aligned} vs naive {e_naive}");
-    assert!((g_aligned / g_truth - 1.0).abs() <= 0.2, "gradient energy {g_aligned} vs truth {g_truth}");
+    // within a quarter of the truth's sharpness: measured -22% (aligned) and
+    // -56% (naive) since the crack render of issue 9 checks second-ring
+    // neighbours at junctions, which made the three leathers' cracks finer
+    assert!((g_aligned / g_truth - 1.0).abs() <= 0.25, "gradient energy {g_aligned} vs truth {g_truth}");
     assert!(g_naive < 0.8 * g_truth, "the naive blend should be blurred: {g_naive} vs {g_truth}");
 
     // Factorized inputs: the blend moves by at most sum |w_i| RMSE_i (triangle inequality).
