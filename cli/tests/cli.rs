@@ -5,11 +5,9 @@
 
 mod common;
 
-use common::{fnv, meso, Dir, RECIPE};
-use std::io::{BufRead, BufReader};
+use common::{fnv, meso, Dir, Watch, RECIPE};
 use std::path::{Path, PathBuf};
 use std::process::{Output, Stdio};
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 fn json(out: &Output) -> serde_json::Value {
@@ -334,33 +332,12 @@ fn runs_killed_at_random_points_leave_no_half_written_output_and_a_usable_cache(
 #[test]
 fn watch_reruns_on_edits_reports_a_broken_recipe_and_recovers() {
     let d = Dir::new();
-    let mut child = meso()
-        .current_dir(d.dir.path())
-        .args(["watch", "r.ron", "--no-cache", "--quiet", "--max-rebuilds", "4", "--debounce-ms", "150"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let (tx, rx) = mpsc::channel();
-    let stdout = child.stdout.take().unwrap();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines() {
-            if tx.send(line.unwrap()).is_err() {
-                break;
-            }
-        }
-    });
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let mut next = || {
-        let left = deadline.saturating_duration_since(Instant::now());
-        match rx.recv_timeout(left) {
-            Ok(l) => l,
-            Err(e) => {
-                let _ = child.kill();
-                panic!("watch gave no line in time: {e}");
-            }
-        }
-    };
+    let mut w = Watch::spawn(
+        d.root(),
+        &["watch", "r.ron", "--no-cache", "--quiet", "--max-rebuilds", "4", "--debounce-ms", "150"],
+        Duration::from_secs(60),
+    );
+    let mut next = || w.next_line();
     assert!(next().starts_with("[build 0] ran: [img, png, exr]"));
     std::thread::sleep(Duration::from_millis(300));
     // An editor's save: write a temporary file, then rename it over the input.
@@ -375,20 +352,9 @@ fn watch_reruns_on_edits_reports_a_broken_recipe_and_recovers() {
     d.write("r.ron", RECIPE);
     let l = next();
     assert!(l.starts_with("[build 4] ran: [exr] (1 ran, 2 cached"), "{l}");
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            assert!(status.success());
-            break;
-        }
-        if t0.elapsed() > Duration::from_secs(10) {
-            let _ = child.kill();
-            panic!("watch did not stop after --max-rebuilds");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    assert!(w.wait_exit());
     let mut err = String::new();
-    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    std::io::Read::read_to_string(&mut w.child.stderr.take().unwrap(), &mut err).unwrap();
     assert!(err.contains("r.ron:"), "the broken recipe is reported: {err}");
     assert!(d.path("out/r/copy2.exr").is_file());
 }

@@ -2,12 +2,12 @@
 //! target feature image re-runs only the analogy and what depends on it; the
 //! source precomputation (`AnalogySource`) stays cached in memory.
 
+mod common;
+
+use common::Watch;
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::sync::mpsc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const RECIPE: &str = r#"Recipe(
     version: 2,
@@ -46,30 +46,12 @@ fn editing_the_target_feature_reruns_only_the_analogy_and_its_downstream_nodes()
     png(&dir.path().join("a.png"), 0);
     png(&dir.path().join("b.png"), 1);
     std::fs::write(dir.path().join("r.ron"), RECIPE).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_meso"))
-        .current_dir(dir.path())
-        .args(["watch", "r.ron", "--no-cache", "--json", "--max-rebuilds", "1", "--debounce-ms", "150"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let (tx, rx) = mpsc::channel();
-    let stdout = child.stdout.take().unwrap();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines() {
-            if tx.send(line.unwrap()).is_err() {
-                break;
-            }
-        }
-    });
-    let deadline = Instant::now() + Duration::from_secs(120);
-    let mut next = || match rx.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-        Ok(l) => l,
-        Err(e) => {
-            let _ = child.kill();
-            panic!("watch gave no build line in time: {e}");
-        }
-    };
+    let mut w = Watch::spawn(
+        dir.path(),
+        &["watch", "r.ron", "--no-cache", "--json", "--max-rebuilds", "1", "--debounce-ms", "150"],
+        Duration::from_secs(120),
+    );
+    let mut next = || w.next_line();
     let first = statuses(&next());
     assert!(first.values().all(|s| s == "ran"), "{first:?}");
     assert_eq!(first.len(), 6, "{first:?}");
@@ -87,12 +69,5 @@ fn editing_the_target_feature_reruns_only_the_analogy_and_its_downstream_nodes()
     assert_eq!(second, want);
     let after = std::fs::read(dir.path().join("out/r/edited.png")).unwrap();
     assert_ne!(before, after, "the edited output follows the new target");
-    let t0 = Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        if t0.elapsed() > Duration::from_secs(10) {
-            let _ = child.kill();
-            panic!("watch did not stop after --max-rebuilds");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    w.wait_exit();
 }

@@ -105,3 +105,58 @@ pub fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
 pub fn fnv(b: &[u8]) -> u64 {
     b.iter().fold(0xcbf29ce484222325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x100000001b3))
 }
+
+/// A running `meso watch` whose stdout lines arrive through a channel, so a
+/// test waits for each build with a deadline instead of blocking forever.
+pub struct Watch {
+    pub child: std::process::Child,
+    lines: std::sync::mpsc::Receiver<String>,
+    deadline: std::time::Instant,
+}
+
+impl Watch {
+    /// Starts `meso` with `args` in `dir`; every line must come within `timeout` of now.
+    pub fn spawn(dir: &Path, args: &[&str], timeout: std::time::Duration) -> Self {
+        use std::io::{BufRead, BufReader};
+        use std::process::Stdio;
+        let mut child =
+            meso().current_dir(dir).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        let stdout = child.stdout.take().unwrap();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines() {
+                if tx.send(line.unwrap()).is_err() {
+                    break;
+                }
+            }
+        });
+        Self { child, lines, deadline: std::time::Instant::now() + timeout }
+    }
+
+    /// The next stdout line; kills the process and fails when the deadline passes.
+    pub fn next_line(&mut self) -> String {
+        match self.lines.recv_timeout(self.deadline.saturating_duration_since(std::time::Instant::now())) {
+            Ok(l) => l,
+            Err(e) => {
+                let _ = self.child.kill();
+                panic!("watch gave no line in time: {e}");
+            }
+        }
+    }
+
+    /// Waits up to ten seconds for the process to exit on its own (after
+    /// `--max-rebuilds`) and returns whether it succeeded.
+    pub fn wait_exit(&mut self) -> bool {
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return status.success();
+            }
+            if t0.elapsed() > std::time::Duration::from_secs(10) {
+                let _ = self.child.kill();
+                panic!("watch did not stop after --max-rebuilds");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+}

@@ -201,19 +201,8 @@ pub fn fit_subspace(a: &RowMat, rows: &[usize], rank: usize, seed: u64) -> Resul
     Ok(Subspace { mean, basis })
 }
 
-/// Squared error of reconstructing `x` from `s`: |x - m|^2 - |W^T (x - m)|^2.
-pub fn subspace_error(x: &[f32], s: &Subspace) -> f64 {
-    let diff: Vec<f64> = x.iter().zip(&s.mean).map(|(a, b)| *a as f64 - *b as f64).collect();
-    let total: f64 = diff.iter().map(|v| v * v).sum();
-    let mut proj = 0.0;
-    for t in 0..s.basis.cols {
-        let p: f64 = (0..diff.len()).map(|j| diff[j] * s.basis.data[j * s.basis.cols + t] as f64).sum();
-        proj += p * p;
-    }
-    (total - proj).max(0.0)
-}
-
-/// [`subspace_error`] of every row of `a`, the projections as one product
+/// Squared error of reconstructing each row `x` of `a` from `s`,
+/// `|x - m|^2 - |W^T (x - m)|^2`: the projections as one product
 /// per fixed chunk of rows (centred in f32, projected by an f32 product,
 /// squared and summed in f64).
 pub fn subspace_errors(a: &RowMat, s: &Subspace) -> Vec<f64> {
@@ -309,6 +298,18 @@ mod tests {
             }
         }
         a
+    }
+
+    /// One row's error, computed directly in f64 (the reference).
+    fn subspace_error(x: &[f32], s: &Subspace) -> f64 {
+        let diff: Vec<f64> = x.iter().zip(&s.mean).map(|(a, b)| *a as f64 - *b as f64).collect();
+        let total: f64 = diff.iter().map(|v| v * v).sum();
+        let mut proj = 0.0;
+        for t in 0..s.basis.cols {
+            let p: f64 = (0..diff.len()).map(|j| diff[j] * s.basis.data[j * s.basis.cols + t] as f64).sum();
+            proj += p * p;
+        }
+        (total - proj).max(0.0)
     }
 
     /// Rows with a decaying spectrum plus a rank-deficient tail.
