@@ -1,6 +1,6 @@
 //! Benchmark of the alignment (dissertation Tables 5.1 and 5.2, and the
 //! throughput target of issue 5). Run in release:
-//! `cargo run --release -p meso-nodes --example bench_align [threads]`.
+//! `cargo run --release -p meso-nodes --example bench_align [threads] [all|tables|throughput]`.
 //! Prints the correlation time per pair on the `(2L+1)^3` grid for direct
 //! evaluation and the FFT path, and reflectance functions aligned per second.
 
@@ -44,17 +44,27 @@ fn main() {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let mut rng = Rng::new(1);
     let dome = Sampling::dome151();
+    let part = std::env::args().nth(2).unwrap_or_else(|| "all".into());
+    if part == "all" || part == "tables" {
+        tables(&mut rng, &dome);
+    }
+    if part == "all" || part == "throughput" {
+        throughput(&mut rng, &pool, threads);
+    }
+}
 
+/// Tables 5.1 and 5.2 (single thread).
+fn tables(rng: &mut Rng, dome: &Sampling) {
     println!("Table 5.1: 2D spherical correlation on the (2L+1)^3 grid, ms per pair (1 thread)");
     println!("{:>3} {:>10} {:>14} {:>12} {:>12}", "L", "grid", "eq5.7 |O|=151", "eq5.10 dir", "eq5.10 FFT");
     for l in [4usize, 8, 16] {
         let grid = So3Grid::new(l, std::f64::consts::PI);
-        let (a, b) = (random_sh(&mut rng, l), random_sh(&mut rng, l));
+        let (a, b) = (random_sh(rng, l), random_sh(rng, l));
         let mut out = vec![0.0; grid.len()];
         let fft = time_ms(0.5, || grid.correlate2(&a, &b, &mut out));
         let direct = if l <= 8 { time_ms(1.0, || grid.correlate2_direct(&a, &b, &mut out)) } else { f64::NAN };
         // eq. 5.7 by quadrature on the dome: b sampled once, a evaluated at R^T w.
-        let q = Quadrature::for_sampling(&dome);
+        let q = Quadrature::for_sampling(dome);
         let mut y = vec![0.0; sh_len(l)];
         let bs: Vec<f64> = q
             .dirs
@@ -98,20 +108,23 @@ fn main() {
         } else {
             f64::NAN
         };
-        let (a4, b4) = (random_factors(&mut rng, l, 4), random_factors(&mut rng, l, 4));
+        let (a4, b4) = (random_factors(rng, l, 4), random_factors(rng, l, 4));
         let direct4 = if l <= 8 { time_ms(1.0, || grid.correlate4_direct(&a4, &b4, &mut out)) } else { f64::NAN };
         for k in [4usize, 6] {
-            let (a, b) = (random_factors(&mut rng, l, k), random_factors(&mut rng, l, k));
+            let (a, b) = (random_factors(rng, l, k), random_factors(rng, l, k));
             let (pa, pb) = (PreparedFactors::new(&a), PreparedFactors::new(&b));
             row.push(time_ms(0.5, || grid.correlate4(&pa, &pb, &mut ws, &mut out)));
         }
         println!("{l:>3} {tensor_direct:>14.3} {direct4:>14.3} {:>12.3} {:>12.3}", row[0], row[1]);
     }
+}
 
+/// Functions aligned per second (grid search + refinement) and the preprocessing cost.
+fn throughput(rng: &mut Rng, pool: &rayon::ThreadPool, threads: usize) {
     println!("\nThroughput at L = 8, K = 4 on {threads} threads (max tilt 90 deg, 8 LM iterations)");
     let p = AlignParams::default();
     let grid = meso_nodes::align::grid_for(&p);
-    let reference = random_factors(&mut rng, p.band, p.rank);
+    let reference = random_factors(rng, p.band, p.rank);
     let count = 4000;
     let funcs: Vec<ShFactors> = (0..count)
         .map(|_| {

@@ -160,10 +160,16 @@ fn synth_case() -> (Btf, Vec<Mat3>, Vec<f64>) {
     let (w, h) = (8, 8);
     let height = procedural::sinusoid(w, h, 0.35, 1.0, 1.0);
     let tangents = procedural::tangent_wave(w, h, 0.0, 0.5, 1.0);
-    let brdf = Brdf::AshikhminShirley { diffuse: [0.3; 3], specular: [0.4; 3], nu: 6.0, nv: 48.0 };
+    let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|x| x.parse::<f64>().ok()).unwrap_or(d);
+    let brdf = Brdf::AshikhminShirley {
+        diffuse: [0.3; 3],
+        specular: [0.4; 3],
+        nu: env("DIAG_NU", 6.0),
+        nv: env("DIAG_NV", 48.0),
+    };
     let mut params = SynthParams::new(w, h, brdf);
     params.flat = false;
-    let s = Sampling::rings(5, 75.0);
+    let s = Sampling::rings(env("DIAG_RINGS", 5.0) as usize, 75.0);
     let out =
         synthesize(&SynthInputs { height: &height, tangents: Some(&tangents), albedo: None }, &s, &s, &params).unwrap();
     let (n, t) = (&out.truth.normals, &out.truth.tangents);
