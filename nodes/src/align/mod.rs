@@ -21,6 +21,7 @@
 pub mod correlate;
 pub mod factor;
 pub mod frames;
+pub mod polish;
 pub mod refine;
 pub mod reparam;
 #[cfg(test)]
@@ -82,6 +83,13 @@ pub struct AlignParams {
     /// plain correlation. Default: false (see the module docs of [`window`]
     /// for the measured effect).
     pub window_normalized: bool,
+    /// Iterations of the sample-domain polishing after the refinement
+    /// ([`polish`]; 0 = off). Default: 12.
+    pub polish_iterations: usize,
+    /// Polar angle of the reference's trusted cap in the polishing, degrees
+    /// (1..=90): only samples whose direction in the reference frame is
+    /// within it are compared. Default: 60.
+    pub polish_cap_deg: f64,
 }
 
 impl Default for AlignParams {
@@ -100,6 +108,8 @@ impl Default for AlignParams {
             hemisphere: Hemisphere::Zero,
             center: true,
             window_normalized: false,
+            polish_iterations: 12,
+            polish_cap_deg: 60.0,
         }
     }
 }
@@ -143,6 +153,9 @@ impl AlignParams {
         }
         if self.clusters < 1 {
             return bad("clusters", self.clusters as f64, ">= 1");
+        }
+        if !(self.polish_cap_deg >= 1.0 && self.polish_cap_deg <= 90.0) {
+            return bad("polish_cap_deg", self.polish_cap_deg, "[1, 90]");
         }
         Ok(())
     }
@@ -227,6 +240,9 @@ pub struct PreparedReference {
     pub refine_side: RefineReference,
     /// The reference at the sample directions, for the window-normalised refinement.
     pub samples: Option<SampledFactors>,
+    /// Sample-domain polishing ([`polish`]) after the refinement: iterations
+    /// and the cosine of the reference's trusted cap.
+    pub polish: Option<(usize, f64)>,
     pub zero: bool,
 }
 
@@ -236,8 +252,15 @@ impl PreparedReference {
             grid_side: PreparedFactors::new(a),
             refine_side: RefineReference::new(a),
             samples: None,
+            polish: None,
             zero: a.norm2() <= 0.0,
         }
+    }
+
+    /// This reference with sample-domain polishing of every alignment.
+    pub fn with_polish(mut self, iterations: usize, cap_deg: f64) -> Self {
+        self.polish = (iterations > 0).then_some((iterations, cap_deg.to_radians().cos()));
+        self
     }
 
     /// A reference known at the sample directions too.
@@ -251,6 +274,7 @@ impl PreparedReference {
 pub struct AlignWorkspace {
     grid: GridWorkspace,
     values: Vec<f64>,
+    polish: polish::PolishWorkspace,
 }
 
 /// Aligns one reflectance function `b` to a prepared reference: grid
@@ -277,7 +301,9 @@ pub fn align_one(
         let idx = argmax_grid(grid, &ws.values);
         return (grid.rotation(idx), ws.values[idx]);
     }
-    let mut best: Option<(Mat3, f64)> = None;
+    // Each candidate is refined (and polished); the best score wins: the
+    // sample-domain NCC when polishing, else the correlation of eq. 5.13.
+    let mut best: Option<(Mat3, f64, f64)> = None;
     for idx in grid_candidates(grid, &ws.values, candidates) {
         let r0 = grid.rotation(idx);
         let out = match (&reference.samples, b_samples) {
@@ -286,12 +312,33 @@ pub fn align_one(
             }
             _ => refine_rotation(&reference.refine_side, b, &r0, refine_iterations),
         };
+        let (rotation, correlation, score) = match (reference.polish, b_samples) {
+            (Some((iterations, cap_cos)), Some((bs, win))) => {
+                let p = polish::polish_rotation(
+                    &reference.refine_side,
+                    bs,
+                    win,
+                    &out.rotation,
+                    cap_cos,
+                    iterations,
+                    &mut ws.polish,
+                );
+                if p.ncc > 0.0 {
+                    // Reported on the scale of eq. 5.13, like every other correlation.
+                    (p.rotation, reference.refine_side.evaluate(b, &p.rotation).0, p.ncc)
+                } else {
+                    (out.rotation, out.correlation, f64::NEG_INFINITY)
+                }
+            }
+            _ => (out.rotation, out.correlation, out.correlation),
+        };
         // Strictly better only: the first candidate (the grid maximum) wins ties.
-        if best.is_none_or(|(_, c)| out.correlation > c * (1.0 + 1e-12) + 1e-300) {
-            best = Some((out.rotation, out.correlation));
+        if best.is_none_or(|(_, _, s)| score > s + 1e-12 * s.abs() + 1e-300) {
+            best = Some((rotation, correlation, score));
         }
     }
-    best.expect("at least one candidate")
+    let (r, c, _) = best.expect("at least one candidate");
+    (r, c)
 }
 
 const CHUNK: usize = 256;
@@ -489,7 +536,8 @@ fn align_cluster(
         let prep = match &ref_samples {
             Some(s) => PreparedReference::with_samples(&reference, s.clone()),
             None => PreparedReference::new(&reference),
-        };
+        }
+        .with_polish(p.polish_iterations, p.polish_cap_deg);
         let res = align_to_reference(grid, funcs, windowed, members, &prep, p);
         for (&x, &(r, c)) in members.iter().zip(&res) {
             rotations[x] = r;
@@ -506,7 +554,7 @@ fn align_cluster(
                 break;
             }
         }
-        match windowed {
+        match windowed.filter(|_| p.window_normalized) {
             Some(w) => {
                 let (next, s) = mean_aligned_windowed(funcs, w, members, rotations);
                 reference = next;
@@ -685,7 +733,7 @@ pub fn align_functions(funcs: &[ShFactors], p: &AlignParams) -> Result<Alignment
 /// the window-normalised refinement and reference ([`window`]).
 pub fn align_measured(m: &Measured, p: &AlignParams) -> Result<Alignment, AlignError> {
     let w = Windowed { samples: &m.samples, window: &m.window, projector: &m.projector };
-    align_impl(&m.funcs, p.window_normalized.then_some(w), p)
+    align_impl(&m.funcs, Some(w), p)
 }
 
 fn align_impl(funcs: &[ShFactors], windowed: Option<Windowed<'_>>, p: &AlignParams) -> Result<Alignment, AlignError> {
@@ -698,7 +746,7 @@ fn align_impl(funcs: &[ShFactors], windowed: Option<Windowed<'_>>, p: &AlignPara
         let (labels, centres) = cluster_functions(funcs, p)?;
         let inits = centres
             .into_iter()
-            .map(|c| match windowed {
+            .map(|c| match windowed.filter(|_| p.window_normalized) {
                 Some(w) => {
                     let (f, s) = sampled_reference(&c, w);
                     (f, Some(s))
@@ -714,7 +762,7 @@ fn align_impl(funcs: &[ShFactors], windowed: Option<Windowed<'_>>, p: &AlignPara
             (ShFactors::zeros(p.band, p.rank), None)
         } else {
             let x = pick_reference(funcs, &all, &mut rng);
-            (funcs[x].clone(), windowed.map(|w| w.samples[x].clone()))
+            (funcs[x].clone(), windowed.filter(|_| p.window_normalized).map(|w| w.samples[x].clone()))
         };
         (vec![0; n], vec![init])
     };

@@ -53,6 +53,17 @@ impl RefineReference {
         }
     }
 
+    /// Generator image `t` (0: the function, 1..4: `G_x, G_y, G_z` applied,
+    /// 4..10: the symmetrised second products) of component `k` of side
+    /// `side` (0 view, 1 light).
+    pub fn image(&self, side: usize, k: usize, t: usize) -> &[f64] {
+        if side == 0 {
+            &self.view[k][t]
+        } else {
+            &self.light[k][t]
+        }
+    }
+
     /// Correlation, gradient and Hessian at `w = 0` for texel functions
     /// already rotated back by `D(R)^T`.
     fn local_model(&self, p: &ShFactors) -> (f64, [f64; 3], [[f64; 3]; 3]) {

@@ -102,28 +102,9 @@ fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let truth = true_frames(w, h);
     let btf = render(w, h, &s, &truth);
     let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
-    // Frames are defined up to one global rotation: remove the best one.
+    // Frames are defined up to one global rotation (and the lobe's half turn).
     let found: Vec<Mat3> = (0..frames.texels()).map(|j| frames.rotation(j)).collect();
-    let mut m = [[0.0; 3]; 3];
-    for (f, t) in found.iter().zip(&truth) {
-        let d = mat_mul(&transpose(t), f);
-        for i in 0..3 {
-            for k in 0..3 {
-                m[i][k] += d[i][k];
-            }
-        }
-    }
-    let g = nearest_rotation(&m);
-    let mut normal_err = Vec::new();
-    let mut tangent_err = Vec::new();
-    for (f, t) in found.iter().zip(&truth) {
-        let tg = mat_mul(t, &g);
-        normal_err.push(angle([f[0][2], f[1][2], f[2][2]], [tg[0][2], tg[1][2], tg[2][2]]));
-        // The lobe is symmetric under a half turn about the normal: the tangent is
-        // defined up to its sign.
-        let e = angle([f[0][0], f[1][0], f[2][0]], [tg[0][0], tg[1][0], tg[2][0]]);
-        tangent_err.push(e.min(180.0 - e));
-    }
+    let (normal_err, tangent_err, offset) = frame_errors(&found, &truth);
     for (j, (a, b)) in normal_err.iter().zip(&tangent_err).enumerate() {
         eprintln!("texel {j}: tilt {:.1} normal {a:.2} tangent {b:.2}", truth[j][2][2].acos().to_degrees());
     }
@@ -131,8 +112,7 @@ fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let max_n = normal_err.iter().cloned().fold(0.0, f64::max);
     let max_t = tangent_err.iter().cloned().fold(0.0, f64::max);
     eprintln!(
-        "normal error median {mn:.3} max {max_n:.3} deg; tangent error median {mt:.3} max {max_t:.3} deg; global offset {:.3} deg",
-        rotation_angle(&g).to_degrees()
+        "normal error median {mn:.3} max {max_n:.3} deg; tangent error median {mt:.3} max {max_t:.3} deg; global offset {offset:.3} deg"
     );
     assert!(mn < 2.0 && mt < 5.0, "normal median {mn}, tangent median {mt}");
 
@@ -192,19 +172,38 @@ fn synth_case() -> (Btf, Vec<Mat3>, Vec<f64>) {
     (out.btf, frames, dark)
 }
 
+/// Normal and tangent errors of `found` against `truth` after removing the
+/// best global rotation `G` (frames are defined up to `R_x -> R_x G`). The
+/// lobe is symmetric under a half turn `S` about its normal, so a texel's
+/// truth is `t_x` or `t_x S` (then `found = t_x S G`), whichever is nearer;
+/// `G` is re-estimated on those choices (a plain mean over frames of both
+/// kinds would be degenerate).
 fn frame_errors(found: &[Mat3], truth: &[Mat3]) -> (Vec<f64>, Vec<f64>, f64) {
-    let mut m = [[0.0; 3]; 3];
-    for (f, t) in found.iter().zip(truth) {
-        let d = mat_mul(&transpose(t), f);
-        for i in 0..3 {
-            for k in 0..3 {
-                m[i][k] += d[i][k];
+    let half = euler_zyz(std::f64::consts::PI, 0.0, 0.0);
+    let turned: Vec<Mat3> = truth.iter().map(|t| mat_mul(t, &half)).collect();
+    let mut chosen: Vec<Mat3> = truth.to_vec();
+    let mut g = IDENTITY;
+    for pass in 0..4 {
+        let mut m = [[0.0; 3]; 3];
+        for (f, t) in found.iter().zip(&chosen) {
+            let d = mat_mul(&transpose(t), f);
+            for i in 0..3 {
+                for k in 0..3 {
+                    m[i][k] += d[i][k];
+                }
             }
         }
+        g = nearest_rotation(&m);
+        if pass == 3 {
+            break;
+        }
+        for (((c, f), t), tt) in chosen.iter_mut().zip(found).zip(truth).zip(&turned) {
+            let e = |r: &Mat3| rotation_angle(&mat_mul(&transpose(&mat_mul(r, &g)), f));
+            *c = if e(tt) < e(t) { *tt } else { *t };
+        }
     }
-    let g = nearest_rotation(&m);
     let (mut ne, mut te) = (Vec::new(), Vec::new());
-    for (f, t) in found.iter().zip(truth) {
+    for (f, t) in found.iter().zip(&chosen) {
         let tg = mat_mul(t, &g);
         ne.push(angle([f[0][2], f[1][2], f[2][2]], [tg[0][2], tg[1][2], tg[2][2]]));
         let e = angle([f[0][0], f[1][0], f[2][0]], [tg[0][0], tg[1][0], tg[2][0]]);
@@ -312,6 +311,12 @@ fn diag_params() -> AlignParams {
     if std::env::var("DIAG_WIN").is_ok() {
         p.window_normalized = true;
     }
+    if let Some(b) = env("DIAG_POLISH") {
+        p.polish_iterations = b as usize;
+    }
+    if let Some(b) = env("DIAG_CAP") {
+        p.polish_cap_deg = b;
+    }
     p
 }
 
@@ -365,4 +370,53 @@ fn compression_gain_at_equal_rank() {
     let g = gravel_case(12);
     let (frames, _) = align_btf(&g, &diag_params()).unwrap();
     compression_table("gravel", &g, &frames, None);
+}
+
+#[test]
+#[ignore = "diagnostic: sample-domain NCC at the found and at the true frames, per texel"]
+fn diag_polish_at_truth() {
+    let (w, h) = (6, 6);
+    let s = Sampling::rings(5, 75.0);
+    let truth = true_frames(w, h);
+    let btf = render(w, h, &s, &truth);
+    let p = diag_params();
+    let m = measure(&btf, &p).unwrap();
+    let a = align_measured(&m, &p).unwrap();
+    let found = &a.rotations;
+    // Gauge from the texels that agree best: iterate the nearest rotation on the inliers.
+    let mut g = IDENTITY;
+    for _ in 0..3 {
+        let mut acc = [[0.0; 3]; 3];
+        for (f, t) in found.iter().zip(&truth) {
+            let d = mat_mul(&transpose(t), f);
+            if rotation_angle(&mat_mul(&transpose(&g), &d)).to_degrees() < 8.0 || g == IDENTITY {
+                for i in 0..3 {
+                    for k in 0..3 {
+                        acc[i][k] += d[i][k];
+                    }
+                }
+            }
+        }
+        g = nearest_rotation(&acc);
+    }
+    let (ne, _, off) = frame_errors(found, &truth);
+    eprintln!("frame_errors on these: normal median {:.2}, offset {off:.2}", median(ne));
+    let via_frames = Frames::from_rotations(w, h, found);
+    let back: Vec<Mat3> = (0..via_frames.texels()).map(|j| via_frames.rotation(j)).collect();
+    eprintln!("frames round trip: max {:.4} deg", (0..back.len()).map(|j| rotation_angle(&mat_mul(&transpose(&back[j]), &found[j])).to_degrees()).fold(0.0, f64::max));
+    let prep = RefineReference::new(&a.references[0]);
+    let cap = p.polish_cap_deg.to_radians().cos();
+    let mut ws = polish::PolishWorkspace::default();
+    for x in 0..found.len() {
+        let tg = mat_mul(&truth[x], &g);
+        let at_found = polish::polish_rotation(&prep, &m.samples[x], &m.window, &found[x], cap, 0, &mut ws).ncc;
+        let at_truth = polish::polish_rotation(&prep, &m.samples[x], &m.window, &tg, cap, 0, &mut ws).ncc;
+        let from_truth = polish::polish_rotation(&prep, &m.samples[x], &m.window, &tg, cap, 30, &mut ws);
+        eprintln!(
+            "x {x}: err {:.2} deg; ncc found {at_found:.5} truth {at_truth:.5} polished-from-truth {:.5} (moved {:.2} deg)",
+            rotation_angle(&mat_mul(&transpose(&tg), &found[x])).to_degrees(),
+            from_truth.ncc,
+            rotation_angle(&mat_mul(&transpose(&tg), &from_truth.rotation)).to_degrees()
+        );
+    }
 }

@@ -107,6 +107,16 @@ impl SampleWindow {
         Self { l_max, views, lights, half_width: 0.15, yv, yl }
     }
 
+    /// `Y_lm` at the view samples, row-major `V x sh_len`.
+    pub fn basis_views(&self) -> &[f64] {
+        &self.yv
+    }
+
+    /// `Y_lm` at the light samples, row-major `L x sh_len`.
+    pub fn basis_lights(&self) -> &[f64] {
+        &self.yl
+    }
+
     /// Window values `s(w_i . n)` of one side with derivatives, for the
     /// direction `n(w) = M exp(sigma [w]x) u`: per sample 10 numbers
     /// (value, gradient, Hessian in [`PAIRS`] order).
