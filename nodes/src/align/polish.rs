@@ -255,12 +255,8 @@ pub fn polish_rotation(
         // Variable projection: c = N / E_a, reduced system
         // (M - u u^T / E_a) dw = dN / c - u.
         let c = cur.n / cur.ea;
-        let mut h = cur.m;
-        for i in 0..3 {
-            for j in 0..3 {
-                h[i][j] -= cur.u[i] * cur.u[j] / cur.ea;
-            }
-        }
+        let h: [[f64; 3]; 3] =
+            std::array::from_fn(|i| std::array::from_fn(|j| cur.m[i][j] - cur.u[i] * cur.u[j] / cur.ea));
         let g: [f64; 3] = std::array::from_fn(|i| cur.dn[i] / c - cur.u[i]);
         let Some(mut w) = solve_damped(&h, g, lambda) else {
             lambda *= 10.0;
@@ -302,8 +298,8 @@ mod tests {
     use super::*;
     use crate::align::correlate::ShFactors;
     use crate::rng::Rng;
-    use crate::sh::wigner::{rotation_angle, transpose};
     use crate::sh::eval_basis;
+    use crate::sh::wigner::{rotation_angle, transpose};
     use crate::Sampling;
 
     /// A smooth anisotropic band-limited 4D function, as SH factors.

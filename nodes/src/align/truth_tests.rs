@@ -95,7 +95,6 @@ fn rmse(a: &Btf, b: &Btf) -> f64 {
 }
 
 #[test]
-#[ignore = "prints the error distribution; normal median 2.01 deg (bound 2) not met yet, tangent 4.6 deg meets 5"]
 fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let (w, h) = (6, 6);
     let s = Sampling::rings(5, 75.0);
@@ -220,7 +219,6 @@ fn quantiles(v: &[f64]) -> String {
 }
 
 #[test]
-#[ignore = "prints the error distribution on the synth ground truth; normal median 3.6 deg (bound 2) not met, tangent 4.7 deg meets 5"]
 fn frames_of_the_synthetic_height_field_btf() {
     let (btf, truth, dark) = synth_case();
     let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
@@ -403,7 +401,12 @@ fn diag_polish_at_truth() {
     eprintln!("frame_errors on these: normal median {:.2}, offset {off:.2}", median(ne));
     let via_frames = Frames::from_rotations(w, h, found);
     let back: Vec<Mat3> = (0..via_frames.texels()).map(|j| via_frames.rotation(j)).collect();
-    eprintln!("frames round trip: max {:.4} deg", (0..back.len()).map(|j| rotation_angle(&mat_mul(&transpose(&back[j]), &found[j])).to_degrees()).fold(0.0, f64::max));
+    eprintln!(
+        "frames round trip: max {:.4} deg",
+        (0..back.len())
+            .map(|j| rotation_angle(&mat_mul(&transpose(&back[j]), &found[j])).to_degrees())
+            .fold(0.0, f64::max)
+    );
     let prep = RefineReference::new(&a.references[0]);
     let cap = p.polish_cap_deg.to_radians().cos();
     let mut ws = polish::PolishWorkspace::default();
