@@ -157,6 +157,14 @@ fn main() {
         let _ = std::fs::remove_file(&tpath);
     }
 
+    // ---- profiling loop: DFMF whole-image decode only
+    // (`decode-loop [IMAGES] [batch]`, threads from RAYON_NUM_THREADS) ----
+    if only == "decode-loop" {
+        let images: usize = std::env::args().nth(2).and_then(|s| s.parse().ok()).unwrap_or(5000);
+        decode_loop(&a, k, images, &dir);
+        return;
+    }
+
     // ---- 3. whole-image decode ----
     if only.is_empty() || only == "decode" {
         let (w, h, ch) = (128, 128, 3);
@@ -188,7 +196,7 @@ fn main() {
         let batched = t0.elapsed().as_secs_f64() / (breps * 81) as f64;
         // bytes one image must touch: the spatial factors (f32, K+1 per texel and channel) and the output
         let bytes = (w * h * ch * (k + 1) * 4 + w * h * ch * 4) as f64;
-        let bandwidth = read_bandwidth();
+        let bandwidth = read_bandwidth(64 << 20, 5);
         println!(
             "decode {w}x{h}x{ch}, K={}: single image {:.1} us ({:.2} GB/s of factors), batched {:.1} us per image ({:.1}x)",
             k + 1,
@@ -221,72 +229,231 @@ fn main() {
     }
 }
 
+/// The benchmark's DFMF file (128x128x3 texels, 81x81 directions, K = 33, f16).
+fn bench_dfmf(a: &RowMat, k: usize, dir: &std::path::Path) -> (meso_nodes::formats::Dfmf, Vec<u8>) {
+    let (w, h, ch, m) = (128, 128, 3, a.cols);
+    let t = truncated_svd(a, k, Solver::Randomized { oversample: 10, power_iters: 2 }, 7).unwrap();
+    let chans: Vec<_> = (0..ch).map(|_| (t.clone(), vec![1.0; m])).collect();
+    let f: Factorized = global_from_svd(
+        w,
+        h,
+        meso_nodes::Sampling::bonn81(),
+        meso_nodes::Sampling::bonn81(),
+        ColourTransform::identity(ch),
+        &chans,
+    );
+    let parts = meso_nodes::adapters::io::dfmf_parts(&f).expect("a global factorization");
+    let bytes = meso_nodes::formats::encode_dfmf(&parts).unwrap();
+    let _ = dir;
+    (meso_nodes::formats::read_dfmf_bytes(&bytes).unwrap(), bytes)
+}
+
+/// `images` whole-image DFMF decodes in a loop, for `perf record` (threads
+/// from RAYON_NUM_THREADS).
+fn decode_loop(a: &RowMat, k: usize, images: usize, dir: &std::path::Path) {
+    let (dfmf, _) = bench_dfmf(a, k, dir);
+    let (w, h, c) = (dfmf.width(), dfmf.height(), dfmf.channels());
+    let batched = std::env::args().nth(3).as_deref() == Some("batch");
+    let (t0, cpu0) = (Instant::now(), cpu_seconds());
+    if batched {
+        let mut out = vec![0f32; 81 * w * h * c];
+        for v in 0..images.div_ceil(81) {
+            let pairs: Vec<(usize, usize)> = (0..81).map(|l| (v % 81, l)).collect();
+            dfmf.decode_images(&pairs, &mut out);
+        }
+    } else {
+        let mut img = vec![0f32; w * h * c];
+        for i in 0..images {
+            dfmf.decode_image(i % 81, (i * 13) % 81, &mut img);
+        }
+    }
+    let count = (if batched { images.div_ceil(81) * 81 } else { images }) as f64;
+    let (per, cpu) = (t0.elapsed().as_secs_f64() / count, (cpu_seconds() - cpu0) / count);
+    println!(
+        "decode-loop{}: {count} images, {:.1} us per image, {:.1} us of CPU per image, {} threads",
+        if batched { " (batches of 81 lights)" } else { "" },
+        per * 1e6,
+        cpu * 1e6,
+        rayon::current_num_threads()
+    );
+}
+
+/// CPU time of all threads of this process so far (Linux schedstat; 0
+/// elsewhere): on a shared machine it is steadier than the wall clock.
+fn cpu_seconds() -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else { return 0.0 };
+    tasks
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .sum::<f64>()
+        / 1e9
+}
+
 /// Whole-image decode of the same DFMF file by Meso's reader and by the C++
 /// btf.hh decoder behind btf-extractor (interpreter in MESO_BTFX_PYTHON,
 /// see scripts/compress/bench_peers.py), with a check that both decode the
-/// same image.
+/// same image. Fair terms: the same f16 file, the same (view, light)
+/// sequence, both produce a W x H x 3 f32 pixel-interleaved image from the
+/// factors and include the conversion to that layout; the peer allocates
+/// its numpy output per call and is timed around the Python call, Meso
+/// decodes into a reused buffer and, in the "fresh" figure, into a newly
+/// allocated zeroed Vec per image. Rounds alternate Meso and the peer, the
+/// best round of each counts (the machine is shared).
 fn dfmf_against_btf_extractor(f: &Factorized, dir: &std::path::Path) {
-    let Some(py) = std::env::var_os("MESO_BTFX_PYTHON") else {
-        println!("DFMF decode vs btf-extractor: skipped (set MESO_BTFX_PYTHON)");
-        return;
-    };
     let parts = meso_nodes::adapters::io::dfmf_parts(f).expect("a global factorization");
     let bytes = meso_nodes::formats::encode_dfmf(&parts).unwrap();
     let path = dir.join("meso_bench_decode.btf");
     std::fs::write(&path, &bytes).unwrap();
     let dfmf = meso_nodes::formats::read_dfmf(&path).unwrap();
     let (w, h, c) = (dfmf.width(), dfmf.height(), dfmf.channels());
+    let (nv, nl) = (dfmf.views().len(), dfmf.lights().len());
     let images = 200;
-    let mut img = vec![0f32; w * h * c];
-    dfmf.decode_image(0, 0, &mut img);
-    let t0 = Instant::now();
-    for i in 0..images {
-        dfmf.decode_image(i % 81, (i * 13) % 81, &mut img);
-    }
-    let ours = t0.elapsed().as_secs_f64() / images as f64;
-    let first = dir.join("meso_bench_decode.f32");
-    let out = python_with(
-        &py.to_string_lossy(),
-        &["decode", &path.to_string_lossy(), &images.to_string(), &first.to_string_lossy()],
-    );
-    let theirs = field(&out, "seconds");
-    // btf.hh returns rows mirrored and BGR; model 0 (RGB), no clamping
-    let raw = std::fs::read(&first).unwrap();
-    let peer: Vec<f32> = raw.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
-    dfmf.decode_image(0, 0, &mut img);
-    let mut worst = 0f32;
-    for y in 0..h {
-        for x in 0..w {
-            for ch in 0..c {
-                let a = img[(y * w + x) * c + ch];
-                let b = peer[((h - 1 - y) * w + x) * c + (c - 1 - ch)];
-                worst = worst.max((a - b).abs() / (1.0 + b.abs()));
-            }
+    let n = w * h * c;
+    let mut img = vec![0f32; n];
+    let single = |img: &mut [f32]| {
+        let t0 = Instant::now();
+        for i in 0..images {
+            dfmf.decode_image(i % nv, (i * 13) % nl, img);
         }
+        t0.elapsed().as_secs_f64() / images as f64
+    };
+    let fresh = || {
+        let t0 = Instant::now();
+        let mut sink = 0.0;
+        for i in 0..images {
+            let mut img = vec![0f32; n];
+            dfmf.decode_image(i % nv, (i * 13) % nl, &mut img);
+            sink += img[i] as f64;
+        }
+        assert!(sink.is_finite());
+        t0.elapsed().as_secs_f64() / images as f64
+    };
+    let mut batch = vec![0f32; nl * n];
+    let batched = |batch: &mut [f32]| {
+        let t0 = Instant::now();
+        let views = 4;
+        for v in 0..views {
+            let pairs: Vec<(usize, usize)> = (0..nl).map(|l| (v * 17 % nv, l)).collect();
+            dfmf.decode_images(&pairs, batch);
+        }
+        t0.elapsed().as_secs_f64() / (views * nl) as f64
+    };
+    // the batch equals single images bit for bit
+    let pairs: Vec<(usize, usize)> = (0..nl).map(|l| (3, l)).collect();
+    dfmf.decode_images(&pairs, &mut batch);
+    for l in [0, 7, nl - 1] {
+        dfmf.decode_image(3, l, &mut img);
+        assert!(img.iter().zip(&batch[l * n..]).all(|(a, b)| a.to_bits() == b.to_bits()), "batch == single");
     }
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let threads = rayon::current_num_threads();
+    let py = std::env::var_os("MESO_BTFX_PYTHON");
+    let first = dir.join("meso_bench_decode.f32");
+    let peer = |omp: usize| -> Option<f64> {
+        let py = py.as_ref()?;
+        let out = Command::new(py)
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/compress/bench_peers.py"))
+            .args(["decode", &path.to_string_lossy(), &images.to_string(), &first.to_string_lossy()])
+            .env("OMP_NUM_THREADS", omp.to_string())
+            .output()
+            .expect("btf-extractor python");
+        assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
+        Some(field(&String::from_utf8_lossy(&out.stdout), "seconds"))
+    };
+    single(&mut img); // warm
+    let inf = f64::INFINITY;
+    let (mut ours, mut ours1, mut ours_fresh, mut ours_batch, mut ours_batch1, mut theirs, mut theirs1) =
+        (inf, inf, inf, inf, inf, inf, inf);
+    for _ in 0..3 {
+        ours = ours.min(single(&mut img));
+        ours_fresh = ours_fresh.min(fresh());
+        ours_batch = ours_batch.min(batched(&mut batch));
+        theirs = theirs.min(peer(threads).unwrap_or(inf));
+        ours1 = ours1.min(one.install(|| single(&mut img)));
+        ours_batch1 = ours_batch1.min(one.install(|| batched(&mut batch)));
+        theirs1 = theirs1.min(peer(1).unwrap_or(inf));
+    }
+    let factor_bytes: usize = dfmf.parts().channels.iter().map(|ch| w * h * ch.k * 2).sum();
+    let touched = (factor_bytes + n * 4) as f64;
+    let (dram, cached) = (read_bandwidth(64 << 20, 5), read_bandwidth(factor_bytes / 4, 200));
     println!(
-        "DFMF {w}x{h}x{c}, K={:?}, f16 ({} MB): meso {:.2} ms per image, btf-extractor {:.2} ms ({:.1}x faster); max rel diff {worst:.2e}",
+        "DFMF {w}x{h}x{c}, K={:?}, f16 ({} MB file, {:.1} MB of spatial factors per image); {threads} threads unless noted",
         dfmf.ranks(),
         bytes.len() / 1_000_000,
-        ours * 1e3,
-        theirs * 1e3,
-        theirs / ours
+        factor_bytes as f64 / 1e6
+    );
+    println!("  terms: same file and (view, light) sequence, W x H x 3 f32 interleaved output incl. layout conversion; best of 3 alternating rounds");
+    println!(
+        "  meso single image {:.1} us (fresh output Vec per image {:.1} us), 1 thread {:.1} us",
+        ours * 1e6,
+        ours_fresh * 1e6,
+        ours1 * 1e6
+    );
+    println!(
+        "  meso batched (all {nl} lights of a view) {:.1} us per image ({:.2}x single), 1 thread {:.1} us ({:.2}x)",
+        ours_batch * 1e6,
+        ours / ours_batch,
+        ours_batch1 * 1e6,
+        ours1 / ours_batch1
+    );
+    if theirs.is_finite() {
+        // btf.hh returns rows mirrored and BGR; model 0 (RGB), no clamping
+        let raw = std::fs::read(&first).unwrap();
+        let peer_img: Vec<f32> = raw.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+        dfmf.decode_image(0, 0, &mut img);
+        let mut worst = 0f32;
+        for y in 0..h {
+            for x in 0..w {
+                for ch in 0..c {
+                    let a = img[(y * w + x) * c + ch];
+                    let b = peer_img[((h - 1 - y) * w + x) * c + (c - 1 - ch)];
+                    worst = worst.max((a - b).abs() / (1.0 + b.abs()));
+                }
+            }
+        }
+        println!(
+            "  btf-extractor {:.1} us per image, 1 thread {:.1} us; max rel diff {worst:.2e}",
+            theirs * 1e6,
+            theirs1 * 1e6
+        );
+        println!(
+            "  speed-up over btf-extractor: single {:.2}x (fresh output {:.2}x), 1 thread {:.2}x; batched {:.2}x, 1 thread {:.2}x",
+            theirs / ours,
+            theirs / ours_fresh,
+            theirs1 / ours1,
+            theirs / ours_batch,
+            theirs1 / ours_batch1
+        );
+    } else {
+        println!("  btf-extractor: skipped (set MESO_BTFX_PYTHON)");
+    }
+    println!(
+        "  memory-bandwidth bound of a single image ({:.2} MB read + written): {:.1} us from DRAM ({:.1} GB/s, 256 MB read), {:.1} us from cache ({:.1} GB/s, {:.1} MB re-read); single image at {:.2}x the DRAM bound, {:.2}x the cache bound",
+        touched / 1e6,
+        touched / dram * 1e6,
+        dram / 1e9,
+        touched / cached * 1e6,
+        cached / 1e9,
+        factor_bytes as f64 / 1e6,
+        ours / (touched / dram),
+        ours / (touched / cached)
     );
     let _ = std::fs::remove_file(&path);
     let _ = std::fs::remove_file(&first);
 }
 
-/// Read bandwidth of this machine now: a parallel sum over 256 MB of f32,
-/// best of five, so the decode's bound is measured in the same run.
-fn read_bandwidth() -> f64 {
+/// Read bandwidth of this machine now: a parallel sum over `floats` f32,
+/// best of `reps`, so the decode's bounds are measured in the same run
+/// (256 MB: from DRAM; the size of the spatial factors: from cache).
+fn read_bandwidth(floats: usize, reps: usize) -> f64 {
     use rayon::prelude::*;
-    let data = vec![1.0f32; 64 << 20];
+    let data = vec![1.0f32; floats];
     let mut best = f64::INFINITY;
     let mut sink = 0.0;
-    for _ in 0..5 {
+    for _ in 0..reps {
         let t0 = Instant::now();
         sink += data
-            .par_chunks(1 << 16)
+            .par_chunks(1 << 14)
             .map(|c| {
                 // eight lanes, so the sum is limited by memory, not by one add chain
                 let mut acc = [0f32; 8];

@@ -12,7 +12,7 @@
 
 use super::bin::{Bin, Out};
 use super::bonn::{self, BtfMeta, Signature};
-use super::panels::{self, Panels, LANES};
+use super::panels::{self, Isa, Lanes, Panels, LANES};
 use super::FormatError;
 use crate::btf::{BtfSource, Sampling};
 use half::f16;
@@ -95,14 +95,6 @@ impl Factors {
         match self {
             Factors::F32(v) => v.iter().position(|x| !x.is_finite()),
             Factors::F64(v) => v.iter().position(|x| !x.is_finite()),
-        }
-    }
-    /// Dot product of the `k` values at `off` with `w`, accumulated in f64.
-    #[inline]
-    fn dot(&self, off: usize, w: &[f64]) -> f64 {
-        match self {
-            Factors::F32(v) => v[off..off + w.len()].iter().zip(w).map(|(&a, &b)| a as f64 * b).sum(),
-            Factors::F64(v) => v[off..off + w.len()].iter().zip(w).map(|(&a, &b)| a * b).sum(),
         }
     }
     fn write<W: Write>(&self, o: &mut Out<W>, s: Scalar) -> Result<(), FormatError> {
@@ -217,50 +209,73 @@ impl ColorModel {
 
     /// Undoes the model in place on the stored channel values `d` (§4.3).
     pub fn apply(self, mean: &[f32; 3], m: &[f32; 9], d: &mut [f64]) {
-        let yuv = |d: &mut [f64]| {
-            let (y, u, v) = (d[0], d[1], d[2]);
-            d[0] = y + 1.13983 * v;
-            d[1] = y - 0.39465 * u - 0.5806 * v;
-            d[2] = y + 2.03211 * u;
-        };
+        self.apply_lanes(mean, m, d.as_chunks_mut::<1>().0);
+    }
+
+    /// [`ColorModel::apply`] on `N` texels at once, `d[channel][texel]`:
+    /// one branch per call and the same arithmetic per texel, so whole
+    /// images and single texels decode to the same bits.
+    pub(crate) fn apply_lanes<const N: usize>(self, mean: &[f32; 3], m: &[f32; 9], d: &mut [[f64; N]]) {
+        fn yuv<const N: usize>(d0: &mut [f64; N], d1: &mut [f64; N], d2: &mut [f64; N]) {
+            for i in 0..N {
+                let (y, u, v) = (d0[i], d1[i], d2[i]);
+                d0[i] = y + 1.13983 * v;
+                d1[i] = y - 0.39465 * u - 0.5806 * v;
+                d2[i] = y + 2.03211 * u;
+            }
+        }
+        fn ylog<const N: usize>(d0: &mut [f64; N]) {
+            for y in d0.iter_mut() {
+                *y = y.exp() - DRR_EPS;
+            }
+        }
+        if let ColorModel::Rgb = self {
+            return;
+        }
+        if let ColorModel::LogRgb = self {
+            for x in d.iter_mut().flatten() {
+                *x = x.exp() - DRR_EPS;
+            }
+            return;
+        }
+        let [d0, d1, d2, ..] = d else { unreachable!("three-channel colour model checked on construction") };
         match self {
-            ColorModel::Rgb => {}
-            ColorModel::Yuv => yuv(d),
+            ColorModel::Yuv => yuv(d0, d1, d2),
             ColorModel::Pca => {
-                let x = [d[0], d[1], d[2]];
-                for (j, dj) in d.iter_mut().enumerate().take(3) {
-                    *dj = (0..3).map(|i| x[i] * m[3 * i + j] as f64).sum::<f64>() + mean[j] as f64;
+                for i in 0..N {
+                    let x = [d0[i], d1[i], d2[i]];
+                    let mix = |j: usize| (0..3).map(|c| x[c] * m[3 * c + j] as f64).sum::<f64>() + mean[j] as f64;
+                    (d0[i], d1[i], d2[i]) = (mix(0), mix(1), mix(2));
                 }
             }
             ColorModel::YCoCg => {
-                let (y, co, cg) = (d[0], d[1], d[2]);
-                d[0] = y + co - cg;
-                d[1] = y + cg;
-                d[2] = y - co - cg;
+                for i in 0..N {
+                    let (y, co, cg) = (d0[i], d1[i], d2[i]);
+                    d0[i] = y + co - cg;
+                    d1[i] = y + cg;
+                    d2[i] = y - co - cg;
+                }
             }
             ColorModel::YlogUv => {
-                d[0] = d[0].exp() - DRR_EPS;
-                yuv(d);
+                ylog(d0);
+                yuv(d0, d1, d2);
             }
             ColorModel::YlogUlogVlog => {
-                d[0] = d[0].exp() - DRR_EPS;
-                for x in &mut d[1..3] {
+                ylog(d0);
+                for x in d1.iter_mut().chain(d2.iter_mut()) {
                     *x = if *x == 0.0 { 0.0 } else { x.signum() * DRR_EPS * x.abs().exp() };
                 }
-                yuv(d);
+                yuv(d0, d1, d2);
             }
             ColorModel::YlogUdivYVdivY => {
-                d[0] = d[0].exp() - DRR_EPS;
-                d[1] *= d[0] + DRR_EPS;
-                d[2] *= d[0] + DRR_EPS;
-                yuv(d);
-            }
-            ColorModel::LogRgb => {
-                for x in d.iter_mut() {
-                    *x = x.exp() - DRR_EPS;
+                ylog(d0);
+                for i in 0..N {
+                    d1[i] *= d0[i] + DRR_EPS;
+                    d2[i] *= d0[i] + DRR_EPS;
                 }
+                yuv(d0, d1, d2);
             }
-            ColorModel::Lab | ColorModel::Spectral(_) | ColorModel::Other(_) => {
+            ColorModel::Rgb | ColorModel::LogRgb | ColorModel::Lab | ColorModel::Spectral(_) | ColorModel::Other(_) => {
                 unreachable!("colour model checked on construction")
             }
         }
@@ -433,47 +448,183 @@ impl Dfmf {
         let (r, c) = (self.parts.rows() as u64, self.parts.cols() as u64);
         self.parts.channels.iter().map(|ch| (r + c + 1) * ch.k as u64 * ch.scalar.size() as u64).sum()
     }
-
-    /// Per channel, the U row of angular row `r` (in f64 and in f32).
-    fn u_rows(&self, r: usize) -> Vec<URow> {
-        self.parts
-            .channels
-            .iter()
-            .map(|ch| {
-                let wide: Vec<f64> = (0..ch.k).map(|k| ch.u.get(r * ch.k + k)).collect();
-                let narrow = wide.iter().map(|&x| x as f32).collect();
-                URow { wide, narrow }
-            })
-            .collect()
-    }
 }
 
-/// One channel's U row: f16 and f32 factors (held as f32) are summed in
-/// f32, as btf.hh does; f64 factors in f64.
-struct URow {
-    wide: Vec<f64>,
-    narrow: Vec<f32>,
-}
+/// Texels per parallel task of a whole-image decode (fixed, so results
+/// cannot depend on the split).
+const GROUP: usize = 64 * LANES;
 
-impl URow {
-    /// `d_c` of texel `j`.
-    #[inline]
-    fn texel(&self, ch: &DfmfChannel, j: usize) -> f64 {
-        match &ch.sv {
-            Factors::F32(v) => panels::texel(&v[j * ch.k..(j + 1) * ch.k], &self.narrow) as f64,
-            Factors::F64(_) => ch.sv.dot(j * ch.k, &self.wide),
-        }
-    }
-}
+/// Below this many multiply-adds an image is decoded on the calling thread:
+/// waking the pool costs more than it saves.
+pub(super) const PARALLEL_MACS: usize = 1 << 17;
 
 impl Dfmf {
-    fn finish(&self, l: usize, d: &mut [f64], out: &mut [f32]) {
+    /// The colour model and the cosine division for `n <= N` texels,
+    /// `d[c][lane]` (channels `first..first + d.len()` of `stride`), into
+    /// `out[lane * stride + first + c]`. f64 as in [`ColorModel::apply`];
+    /// without the cosine flag nothing is divided (x / 1 is x).
+    #[inline]
+    fn finish<const N: usize>(
+        &self,
+        l: usize,
+        d: &mut [[f64; N]],
+        n: usize,
+        out: &mut [f32],
+        stride: usize,
+        first: usize,
+    ) {
         let p = &self.parts;
-        p.color_model.apply(&p.color_mean, &p.color_matrix, d);
-        let cos = if p.meta.cosine { self.light_cos[l] as f64 } else { 1.0 };
-        for (o, &x) in out.iter_mut().zip(d.iter()) {
-            *o = (x / cos) as f32;
+        p.color_model.apply_lanes(&p.color_mean, &p.color_matrix, d);
+        let cos = p.meta.cosine.then(|| self.light_cos[l] as f64);
+        for (c, dc) in d.iter().enumerate() {
+            let out = out[first + c..].iter_mut().step_by(stride);
+            match cos {
+                Some(cos) => out.zip(&dc[..n]).for_each(|(o, &x)| *o = (x / cos) as f32),
+                None => out.zip(&dc[..n]).for_each(|(o, &x)| *o = x as f32),
+            }
         }
+    }
+
+    /// True when every channel has panels (f16 and f32 files): the fast paths.
+    fn paneled(&self) -> bool {
+        self.panels.iter().all(Option::is_some)
+    }
+
+    /// U row `r` of channel `c` in f32 (f16 and f32 channels).
+    #[inline]
+    fn u_narrow(&self, c: usize, r: usize) -> &[f32] {
+        let ch = &self.parts.channels[c];
+        match &ch.u {
+            Factors::F32(v) => &v[r * ch.k..(r + 1) * ch.k],
+            Factors::F64(_) => unreachable!("f64 channels have no panels"),
+        }
+    }
+
+    /// Multiply-adds of one image, to decide on threads.
+    pub(super) fn image_macs(&self) -> usize {
+        self.parts.cols() * self.parts.channels.iter().map(|c| c.k.max(1)).sum::<usize>()
+    }
+
+    /// Texels `j0 .. j0 + out.len() / C` (j0 a multiple of 16) of the
+    /// image of angular row `r` (light `l`), through the panel kernels, four
+    /// panels (64 texels) at a time.
+    fn decode_panels(&self, isa: Isa, r: usize, l: usize, j0: usize, out: &mut [f32]) {
+        const Q: usize = 4;
+        let c = self.channels();
+        let n = out.len() / c;
+        let p = &self.parts;
+        let plain = p.color_model == ColorModel::Rgb && !p.meta.cosine;
+        let elementwise = matches!(p.color_model, ColorModel::Rgb | ColorModel::LogRgb);
+        // accs[ci * Q + q]: channel ci of the q-th panel of a step
+        let mut stack = [[0f32; LANES]; 4 * Q];
+        let mut heap = Vec::new();
+        let accs: &mut [Lanes] = if c <= 4 {
+            &mut stack[..c * Q]
+        } else {
+            heap.resize(c * Q, [0f32; LANES]);
+            &mut heap
+        };
+        for s0 in (0..n).step_by(Q * LANES) {
+            let (first, texels) = ((j0 + s0) / LANES, (Q * LANES).min(n - s0));
+            let q = texels.div_ceil(LANES);
+            for (ci, (pn, acc)) in self.panels.iter().zip(accs.chunks_exact_mut(Q)).enumerate() {
+                let (pn, u) = (pn.as_ref().expect("paneled"), self.u_narrow(ci, r));
+                if q == Q {
+                    pn.panels4(isa, first, u, acc.try_into().unwrap());
+                } else {
+                    for (qi, a) in acc[..q].iter_mut().enumerate() {
+                        pn.panel(isa, first + qi, u, a);
+                    }
+                }
+            }
+            for qi in 0..q {
+                let m = LANES.min(texels - qi * LANES);
+                let t0 = s0 + qi * LANES;
+                let out = &mut out[t0 * c..(t0 + m) * c];
+                if plain {
+                    panels::interleave(isa, accs, qi, Q, c, m, out);
+                } else if elementwise {
+                    for ci in 0..c {
+                        let mut d = [accs[ci * Q + qi].map(|x| x as f64)];
+                        self.finish(l, &mut d, m, out, c, ci);
+                    }
+                } else {
+                    let mut d = [0, 1, 2].map(|ci| accs[ci * Q + qi].map(|x| x as f64));
+                    self.finish(l, &mut d, m, out, c, 0);
+                }
+            }
+        }
+    }
+
+    /// The per-texel path for files with f64 channels (summed in f64).
+    fn decode_image_f64(&self, v: usize, l: usize, out: &mut [f32]) {
+        let (c, w) = (self.channels(), self.parts.width);
+        out.par_chunks_mut(c * w).enumerate().for_each(|(y, row)| {
+            for (x, px) in row.chunks_exact_mut(c).enumerate() {
+                self.decode(v, l, x, y, px);
+            }
+        });
+    }
+
+    /// Several whole images, `out[i * W H C + (y W + x) C + c]` for
+    /// `pairs[i] = (view, light)`, e.g. all lights of one view. A
+    /// matrix-matrix product: each panel of the spatial factors is widened
+    /// once and multiplied by the U rows of all images (four at a time), so
+    /// the factors are streamed once per batch, not once per image. Equal bit
+    /// for bit to [`BtfSource::decode_image`] of each pair.
+    pub fn decode_images(&self, pairs: &[(usize, usize)], out: &mut [f32]) {
+        let (texels, c, lights) = (self.parts.cols(), self.channels(), self.parts.lights.len());
+        let img = texels * c;
+        assert_eq!(out.len(), pairs.len() * img, "decode_images output length");
+        if !self.paneled() || pairs.len() < 2 {
+            for (&(v, l), o) in pairs.iter().zip(out.chunks_exact_mut(img)) {
+                self.decode_image(v, l, o);
+            }
+            return;
+        }
+        let isa = Isa::detect();
+        let rows: Vec<usize> = pairs.iter().map(|&(v, l)| v * lights + l).collect();
+        // per channel, the U rows of all images
+        let us: Vec<Vec<&[f32]>> = (0..c).map(|ci| rows.iter().map(|&r| self.u_narrow(ci, r)).collect()).collect();
+        // per task, its texel range in every image
+        let groups = texels.div_ceil(GROUP);
+        let mut tasks: Vec<Vec<&mut [f32]>> = (0..groups).map(|_| Vec::with_capacity(pairs.len())).collect();
+        for image in out.chunks_exact_mut(img) {
+            for (task, part) in tasks.iter_mut().zip(image.chunks_mut(GROUP * c)) {
+                task.push(part);
+            }
+        }
+        let p = &self.parts;
+        let plain = p.color_model == ColorModel::Rgb && !p.meta.cosine;
+        tasks.into_par_iter().enumerate().for_each(|(g, mut parts)| {
+            let n = parts[0].len() / c;
+            let mut widened = Vec::new();
+            let mut accs = vec![[0f32; LANES]; c * pairs.len()];
+            for p0 in (0..n).step_by(LANES) {
+                let (panel, m) = ((g * GROUP + p0) / LANES, LANES.min(n - p0));
+                for (ci, (pn, acc)) in self.panels.iter().zip(accs.chunks_exact_mut(pairs.len())).enumerate() {
+                    let pn = pn.as_ref().expect("paneled");
+                    pn.widen(isa, panel, &mut widened);
+                    panels::batch(isa, &widened, &us[ci], acc);
+                }
+                for (i, part) in parts.iter_mut().enumerate() {
+                    let out = &mut part[p0 * c..(p0 + m) * c];
+                    let acc = |ci: usize| &accs[ci * pairs.len() + i];
+                    let l = pairs[i].1;
+                    if plain {
+                        panels::interleave(isa, &accs, i, pairs.len(), c, m, out);
+                    } else if matches!(p.color_model, ColorModel::Rgb | ColorModel::LogRgb) {
+                        for ci in 0..c {
+                            let mut d = [acc(ci).map(|x| x as f64)];
+                            self.finish(l, &mut d, m, out, c, ci);
+                        }
+                    } else {
+                        let mut d = [0, 1, 2].map(|ci| acc(ci).map(|x| x as f64));
+                        self.finish(l, &mut d, m, out, c, 0);
+                    }
+                }
+            }
+        });
     }
 }
 
@@ -500,46 +651,45 @@ impl BtfSource for Dfmf {
     fn decode(&self, v: usize, l: usize, x: usize, y: usize, out: &mut [f32]) {
         let c = self.channels();
         let j = y * self.parts.width + x;
-        let urows = self.u_rows(v * self.parts.lights.len() + l);
-        let mut d: Vec<f64> = self.parts.channels.iter().zip(&urows).map(|(ch, u)| u.texel(ch, j)).collect();
-        self.finish(l, &mut d, &mut out[..c]);
+        let r = v * self.parts.lights.len() + l;
+        let mut stack = [[0f64; 1]; 4];
+        let mut heap;
+        let d: &mut [[f64; 1]] = if c <= stack.len() {
+            &mut stack[..c]
+        } else {
+            heap = vec![[0f64; 1]; c];
+            &mut heap
+        };
+        for (dc, ch) in d.iter_mut().zip(&self.parts.channels) {
+            let u = r * ch.k..(r + 1) * ch.k;
+            let sv = j * ch.k..(j + 1) * ch.k;
+            dc[0] = match (&ch.u, &ch.sv) {
+                (Factors::F32(uv), Factors::F32(svv)) => panels::texel(&svv[sv], &uv[u]) as f64,
+                (uf, svf) => (0..ch.k).map(|t| uf.get(r * ch.k + t) * svf.get(j * ch.k + t)).sum(),
+            };
+        }
+        self.finish(l, d, 1, out, c, 0);
     }
 
     /// A matrix-vector product per channel over panels of 16 texels
-    /// ([`panels`]), fixed groups of panels in parallel; every texel is
-    /// computed on its own, so the result does not depend on the thread
-    /// count, and equals [`BtfSource::decode`] bit for bit.
+    /// ([`panels`]), on the calling thread for small images and in fixed
+    /// groups of panels in parallel for large ones, straight into `out`;
+    /// every texel is computed on its own, so the result does not depend on
+    /// the thread count, and equals [`BtfSource::decode`] bit for bit.
     fn decode_image(&self, v: usize, l: usize, out: &mut [f32]) {
-        let (texels, c) = (self.parts.width * self.parts.height, self.channels());
+        let (texels, c) = (self.parts.cols(), self.channels());
         assert_eq!(out.len(), texels * c, "decode_image output length");
-        let urows = self.u_rows(v * self.parts.lights.len() + l);
-        const GROUP: usize = 64 * LANES;
-        out.par_chunks_mut(GROUP * c).enumerate().for_each(|(g, chunk)| {
-            let j0 = g * GROUP;
-            let n = chunk.len() / c;
-            let mut vals = vec![[0f32; LANES]; c];
-            let mut scratch = Vec::new();
-            let mut d = vec![0.0; c];
-            for p0 in (0..n).step_by(LANES) {
-                let panel = (j0 + p0) / LANES;
-                for ((pn, u), vc) in self.panels.iter().zip(&urows).zip(vals.iter_mut()) {
-                    if let Some(pn) = pn {
-                        pn.panel(panel, &u.narrow, &mut scratch, vc);
-                    }
-                }
-                #[allow(clippy::needless_range_loop)] // one lane across several per-channel arrays
-                for lane in 0..LANES.min(n - p0) {
-                    for (ci, dc) in d.iter_mut().enumerate() {
-                        *dc = match &self.panels[ci] {
-                            Some(_) => vals[ci][lane] as f64,
-                            None => urows[ci].texel(&self.parts.channels[ci], j0 + p0 + lane),
-                        };
-                    }
-                    let x = (p0 + lane) * c;
-                    self.finish(l, &mut d, &mut chunk[x..x + c]);
-                }
-            }
-        });
+        if !self.paneled() {
+            return self.decode_image_f64(v, l, out);
+        }
+        let (isa, r) = (Isa::detect(), v * self.parts.lights.len() + l);
+        if self.image_macs() < PARALLEL_MACS {
+            self.decode_panels(isa, r, l, 0, out);
+        } else {
+            out.par_chunks_mut(GROUP * c)
+                .enumerate()
+                .for_each(|(g, part)| self.decode_panels(isa, r, l, g * GROUP, part));
+        }
     }
 }
 

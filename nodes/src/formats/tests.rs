@@ -137,6 +137,76 @@ fn decoder_matches_the_factor_product_to_half_precision() {
     }
 }
 
+/// Whole images (single and batched, on one thread and on several) equal
+/// random access bit for bit, in every decodable colour model, with and
+/// without the cosine flag, for f16, f32 and mixed/f64 factors, on an image
+/// large enough to be decoded in parallel and with ragged panels and groups.
+#[test]
+fn whole_image_and_batched_decode_equal_random_access_bit_for_bit() {
+    let (w, h) = (50, 44);
+    let (views, lights) = (Sampling::rings(1, 30.0), Sampling::rings(2, 60.0));
+    let nl = lights.len();
+    let pairs: Vec<(usize, usize)> = (0..nl.min(6)).map(|l| (1, l)).chain([(0, nl - 1), (2, 0)]).collect();
+    let models = [
+        ColorModel::Rgb,
+        ColorModel::Yuv,
+        ColorModel::Pca,
+        ColorModel::YCoCg,
+        ColorModel::YlogUv,
+        ColorModel::YlogUlogVlog,
+        ColorModel::YlogUdivYVdivY,
+        ColorModel::LogRgb,
+    ];
+    let scalars = [
+        [Scalar::F16; 3],
+        [Scalar::F32; 3],
+        [Scalar::F16, Scalar::F32, Scalar::F16],
+        [Scalar::F16, Scalar::F64, Scalar::F32],
+    ];
+    let pools: Vec<rayon::ThreadPool> =
+        [1, 3].iter().map(|&t| rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap()).collect();
+    for (si, sc) in scalars.iter().enumerate() {
+        let ks = [(20, sc[0]), (22, sc[1]), (19, sc[2])];
+        let mut parts = random_parts(w, h, views.clone(), lights.clone(), &ks, 40 + si as u64);
+        for ch in &mut parts.channels {
+            if let Factors::F32(sv) = &mut ch.sv {
+                sv.iter_mut().for_each(|x| *x *= 0.3);
+            }
+        }
+        parts.color_mean = [0.1, -0.2, 0.3];
+        parts.color_matrix = [0.6, 0.3, 0.1, -0.2, 0.9, 0.4, 0.5, -0.7, 0.2];
+        for model in models {
+            for cosine in [false, true] {
+                let mut p = parts.clone();
+                p.color_model = model;
+                p.meta.cosine = cosine;
+                let d = Dfmf::from_parts(p).unwrap();
+                assert!(d.image_macs() >= super::dfmf::PARALLEL_MACS, "the image is decoded in parallel");
+                let n = w * h * 3;
+                let mut batch = vec![f32::NAN; pairs.len() * n];
+                pools[1].install(|| d.decode_images(&pairs, &mut batch));
+                let mut img = vec![f32::NAN; n];
+                let mut px = [0f32; 3];
+                for (i, &(v, l)) in pairs.iter().enumerate() {
+                    for pool in &pools {
+                        pool.install(|| d.decode_image(v, l, &mut img));
+                        let what = format!("{sc:?} {model:?} cosine {cosine} v{v} l{l}");
+                        assert!(img.iter().all(|x| x.is_finite()), "{what}");
+                        for j in 0..w * h {
+                            d.decode(v, l, j % w, j / w, &mut px);
+                            for c in 0..3 {
+                                let (a, b, e) = (img[j * 3 + c], batch[i * n + j * 3 + c], px[c]);
+                                assert_eq!(a.to_bits(), e.to_bits(), "{what} texel {j} c{c}: image {a} vs texel {e}");
+                                assert_eq!(b.to_bits(), e.to_bits(), "{what} texel {j} c{c}: batch {b} vs texel {e}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// A K=1 DFMF whose stored values at texel j are `d[j]` (u = 1).
 fn with_values(model: ColorModel, d: &[[f64; 3]], mean: [f32; 3], m: [f32; 9], cosine: bool) -> Dfmf {
     let lights = Sampling::custom("l", vec![Direction::new(0.0, 0.0), Direction::new(60.0, 90.0)]);
