@@ -349,7 +349,8 @@ fn dfmf_against_btf_extractor(f: &Factorized, dir: &std::path::Path) {
     let threads = rayon::current_num_threads();
     let py = std::env::var_os("MESO_BTFX_PYTHON");
     let first = dir.join("meso_bench_decode.f32");
-    let peer = |omp: usize| -> Option<f64> {
+    // wall seconds and CPU seconds (all threads) per image
+    let peer = |omp: usize| -> Option<(f64, f64)> {
         let py = py.as_ref()?;
         let out = Command::new(py)
             .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/compress/bench_peers.py"))
@@ -358,20 +359,31 @@ fn dfmf_against_btf_extractor(f: &Factorized, dir: &std::path::Path) {
             .output()
             .expect("btf-extractor python");
         assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
-        Some(field(&String::from_utf8_lossy(&out.stdout), "seconds"))
+        let out = String::from_utf8_lossy(&out.stdout);
+        Some((field(&out, "seconds"), field(&out, "cpu")))
+    };
+    // the CPU time of one thread's decodes does not count time spent waiting
+    // for a core, so its ratio holds up on a loaded machine
+    let single_cpu = |img: &mut [f32]| {
+        let c0 = cpu_seconds();
+        single(img);
+        (cpu_seconds() - c0) / images as f64
     };
     single(&mut img); // warm
     let inf = f64::INFINITY;
     let (mut ours, mut ours1, mut ours_fresh, mut ours_batch, mut ours_batch1, mut theirs, mut theirs1) =
         (inf, inf, inf, inf, inf, inf, inf);
+    let (mut cpu1, mut theirs_cpu1) = (inf, inf);
     for _ in 0..3 {
         ours = ours.min(single(&mut img));
         ours_fresh = ours_fresh.min(fresh());
         ours_batch = ours_batch.min(batched(&mut batch));
-        theirs = theirs.min(peer(threads).unwrap_or(inf));
+        theirs = theirs.min(peer(threads).map_or(inf, |p| p.0));
         ours1 = ours1.min(one.install(|| single(&mut img)));
+        cpu1 = cpu1.min(one.install(|| single_cpu(&mut img)));
         ours_batch1 = ours_batch1.min(one.install(|| batched(&mut batch)));
-        theirs1 = theirs1.min(peer(1).unwrap_or(inf));
+        let (t1, c1) = peer(1).unwrap_or((inf, inf));
+        (theirs1, theirs_cpu1) = (theirs1.min(t1), theirs_cpu1.min(c1));
     }
     let factor_bytes: usize = dfmf.parts().channels.iter().map(|ch| w * h * ch.k * 2).sum();
     let touched = (factor_bytes + n * 4) as f64;
@@ -415,6 +427,12 @@ fn dfmf_against_btf_extractor(f: &Factorized, dir: &std::path::Path) {
             "  btf-extractor {:.1} us per image, 1 thread {:.1} us; max rel diff {worst:.2e}",
             theirs * 1e6,
             theirs1 * 1e6
+        );
+        println!(
+            "  CPU time per image on 1 thread (robust to load): meso {:.1} us, btf-extractor {:.1} us ({:.2}x)",
+            cpu1 * 1e6,
+            theirs_cpu1 * 1e6,
+            theirs_cpu1 / cpu1
         );
         println!(
             "  speed-up over btf-extractor: single {:.2}x (fresh output {:.2}x), 1 thread {:.2}x; batched {:.2}x, 1 thread {:.2}x",

@@ -9,7 +9,8 @@ wrapper), which builds only with numpy < 2 and Cython < 3: install it into its
 own virtualenv and point MESO_BTFX_PYTHON at that interpreter, e.g.
   python3 -m venv /tmp/btfx && /tmp/btfx/bin/pip install "numpy<2" "cython<3" poetry-core setuptools wheel
   /tmp/btfx/bin/pip install --no-build-isolation btf-extractor
-It prints "seconds=<per image> images=N" and, with OUT, writes the first
+It prints "seconds=<per image> cpu=<CPU seconds of all threads per image>
+images=N" and, with OUT, writes the first
 image (view 0, light 0; rows and channels as btf.hh returns them).
 
 Prints "seconds=... residual=..." (residual: Frobenius norm of the
@@ -61,13 +62,14 @@ def main():
         views = len(btf.angles_vs_index_dict) // lights
         picks = [((i * 13) % lights, i % views) for i in range(images)]
         btf._angleindex_to_image_unsafe(0, 0)  # warm the caches as the Rust side does
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for light, view in picks:
             img = btf._angleindex_to_image_unsafe(light, view)
         secs = (time.perf_counter() - t0) / images
+        cpu = (time.process_time() - c0) / images
         if len(sys.argv) > 4:
             btf._angleindex_to_image_unsafe(0, 0).astype("<f4").tofile(sys.argv[4])
-        print(f"seconds={secs} images={images} shape={img.shape}")
+        print(f"seconds={secs} cpu={cpu} images={images} shape={img.shape}")
     else:
         raise SystemExit(f"unknown benchmark {what}")
 

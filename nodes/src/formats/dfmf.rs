@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use std::any::Any;
 use std::io::{Read, Write};
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 /// Scalar type of a channel's factors in the file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -454,6 +454,10 @@ impl Dfmf {
 /// cannot depend on the split).
 const GROUP: usize = 64 * LANES;
 
+/// Texels per parallel task of a batch: small enough that the task's
+/// widened panels stay in cache while every image is computed from them.
+const BATCH_GROUP: usize = 16 * LANES;
+
 /// Below this many multiply-adds an image is decoded on the calling thread:
 /// waking the pool costs more than it saves.
 pub(super) const PARALLEL_MACS: usize = 1 << 17;
@@ -568,10 +572,11 @@ impl Dfmf {
 
     /// Several whole images, `out[i * W H C + (y W + x) C + c]` for
     /// `pairs[i] = (view, light)`, e.g. all lights of one view. A
-    /// matrix-matrix product: each panel of the spatial factors is widened
-    /// once and multiplied by the U rows of all images (four at a time), so
-    /// the factors are streamed once per batch, not once per image. Equal bit
-    /// for bit to [`BtfSource::decode_image`] of each pair.
+    /// matrix-matrix product: each task widens its 256 texels' panels once
+    /// and multiplies them by the U rows of all images (eight at a time), so
+    /// the spatial factors are read and widened once per batch, not once per
+    /// image, and each image's output is written in runs of 256 texels.
+    /// Equal bit for bit to [`BtfSource::decode_image`] of each pair.
     pub fn decode_images(&self, pairs: &[(usize, usize)], out: &mut [f32]) {
         let (texels, c, lights) = (self.parts.cols(), self.channels(), self.parts.lights.len());
         let img = texels * c;
@@ -587,40 +592,64 @@ impl Dfmf {
         // per channel, the U rows of all images
         let us: Vec<Vec<&[f32]>> = (0..c).map(|ci| rows.iter().map(|&r| self.u_narrow(ci, r)).collect()).collect();
         // per task, its texel range in every image
-        let groups = texels.div_ceil(GROUP);
+        let groups = texels.div_ceil(BATCH_GROUP);
         let mut tasks: Vec<Vec<&mut [f32]>> = (0..groups).map(|_| Vec::with_capacity(pairs.len())).collect();
         for image in out.chunks_exact_mut(img) {
-            for (task, part) in tasks.iter_mut().zip(image.chunks_mut(GROUP * c)) {
+            for (task, part) in tasks.iter_mut().zip(image.chunks_mut(BATCH_GROUP * c)) {
                 task.push(part);
             }
         }
         let p = &self.parts;
         let plain = p.color_model == ColorModel::Rgb && !p.meta.cosine;
+        let elementwise = matches!(p.color_model, ColorModel::Rgb | ColorModel::LogRgb);
+        let ks: Vec<usize> = p.channels.iter().map(|ch| ch.k).collect();
+        const B: usize = panels::BATCH;
+        // per channel and block of B images, the transposed U rows
+        let uts: Vec<Vec<Vec<[f32; B]>>> = us
+            .iter()
+            .zip(&ks)
+            .map(|(u, &k)| u.chunks(B).map(|blk| panels::transpose_block(blk, k)).collect())
+            .collect();
         tasks.into_par_iter().enumerate().for_each(|(g, mut parts)| {
             let n = parts[0].len() / c;
-            let mut widened = Vec::new();
-            let mut accs = vec![[0f32; LANES]; c * pairs.len()];
-            for p0 in (0..n).step_by(LANES) {
-                let (panel, m) = ((g * GROUP + p0) / LANES, LANES.min(n - p0));
-                for (ci, (pn, acc)) in self.panels.iter().zip(accs.chunks_exact_mut(pairs.len())).enumerate() {
-                    let pn = pn.as_ref().expect("paneled");
-                    pn.widen(isa, panel, &mut widened);
-                    panels::batch(isa, &widened, &us[ci], acc);
+            let np = n.div_ceil(LANES);
+            // the task's panels widened once, channel-major: reused by every image
+            let offsets: Vec<usize> =
+                ks.iter().scan(0, |o, &k| Some(std::mem::replace(o, *o + np * k * LANES))).collect();
+            let mut widened = vec![0f32; np * ks.iter().sum::<usize>() * LANES];
+            for (ci, pn) in self.panels.iter().enumerate() {
+                let size = ks[ci] * LANES;
+                for q in 0..np {
+                    let at = offsets[ci] + q * size;
+                    pn.as_ref().expect("paneled").widen(isa, g * BATCH_GROUP / LANES + q, &mut widened[at..at + size]);
                 }
-                for (i, part) in parts.iter_mut().enumerate() {
-                    let out = &mut part[p0 * c..(p0 + m) * c];
-                    let acc = |ci: usize| &accs[ci * pairs.len() + i];
-                    let l = pairs[i].1;
-                    if plain {
-                        panels::interleave(isa, &accs, i, pairs.len(), c, m, out);
-                    } else if matches!(p.color_model, ColorModel::Rgb | ColorModel::LogRgb) {
-                        for ci in 0..c {
-                            let mut d = [acc(ci).map(|x| x as f64)];
-                            self.finish(l, &mut d, m, out, c, ci);
+            }
+            // accs[ci][i]: channel ci of image b0 + i
+            let mut accs = vec![[[0f32; LANES]; B]; c];
+            for b0 in (0..pairs.len()).step_by(B) {
+                let bn = B.min(pairs.len() - b0);
+                for q in 0..np {
+                    for ci in 0..c {
+                        let size = ks[ci] * LANES;
+                        let rows = &widened[offsets[ci] + q * size..][..size];
+                        panels::batch(isa, rows, &uts[ci][b0 / B], &mut accs[ci]);
+                    }
+                    let m = LANES.min(n - q * LANES);
+                    let accs = accs.as_flattened();
+                    for i in 0..bn {
+                        let out = &mut parts[b0 + i][q * LANES * c..(q * LANES + m) * c];
+                        let l = pairs[b0 + i].1;
+                        if plain {
+                            panels::interleave(isa, accs, i, B, c, m, out);
+                        } else if elementwise {
+                            for ci in 0..c {
+                                let mut d = [accs[ci * B + i].map(|x| x as f64)];
+                                self.finish(l, &mut d, m, out, c, ci);
+                            }
+                        } else {
+                            let mut d = [0, 1, 2].map(|ci| accs[ci * B + i].map(|x| x as f64));
+                            self.finish(l, &mut d, m, out, c, 0);
                         }
-                    } else {
-                        let mut d = [0, 1, 2].map(|ci| acc(ci).map(|x| x as f64));
-                        self.finish(l, &mut d, m, out, c, 0);
                     }
                 }
             }
@@ -683,8 +712,21 @@ impl BtfSource for Dfmf {
             return self.decode_image_f64(v, l, out);
         }
         let (isa, r) = (Isa::detect(), v * self.parts.lights.len() + l);
-        if self.image_macs() < PARALLEL_MACS {
+        let threads = rayon::current_num_threads();
+        if self.image_macs() < PARALLEL_MACS || threads == 1 {
             self.decode_panels(isa, r, l, 0, out);
+        } else if rayon::current_thread_index().is_none() && std::env::var_os("MESO_DECODE_STEAL").is_none() {
+            // called from outside the pool: a fixed share per pool thread,
+            // so each thread decodes the same texels every call and keeps
+            // its part of the factors in its own cache
+            let share = texels.div_ceil(LANES).div_ceil(threads).div_ceil(4) * 4 * LANES;
+            let parts: Vec<Mutex<&mut [f32]>> = out.chunks_mut(share * c).map(Mutex::new).collect();
+            rayon::broadcast(|ctx| {
+                if let Some(part) = parts.get(ctx.index()) {
+                    let mut part = part.lock().unwrap_or_else(|e| e.into_inner());
+                    self.decode_panels(isa, r, l, ctx.index() * share, &mut part);
+                }
+            });
         } else {
             out.par_chunks_mut(GROUP * c)
                 .enumerate()

@@ -21,8 +21,7 @@ pub(crate) const LANES: usize = 16;
 pub(crate) type Lanes = [f32; LANES];
 
 /// Images decoded together by the batch kernel (one or two registers each).
-const BLOCK: usize = 4;
-const BLOCK512: usize = 8;
+pub(crate) const BATCH: usize = 8;
 
 /// One channel's spatial factor in panels.
 #[derive(Clone, Debug, PartialEq)]
@@ -54,13 +53,6 @@ impl Isa {
             }
         }
         Isa::Portable
-    }
-
-    fn is_avx512(self) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        return self == Isa::Avx512;
-        #[cfg(not(target_arch = "x86_64"))]
-        false
     }
 
     /// Every instruction set this CPU can run (for tests).
@@ -152,14 +144,12 @@ impl Panels {
 
     /// Panel `p` widened to f32 into `rows` (`k * 16` values), for reuse by
     /// several images ([`batch`]).
-    pub(crate) fn widen(&self, isa: Isa, p: usize, rows: &mut Vec<f32>) {
+    pub(crate) fn widen(&self, isa: Isa, p: usize, rows: &mut [f32]) {
         let n = self.k * LANES;
-        rows.clear();
         if self.halves.is_empty() {
-            rows.extend_from_slice(&self.floats[p * n..(p + 1) * n]);
+            rows.copy_from_slice(&self.floats[p * n..(p + 1) * n]);
             return;
         }
-        rows.resize(n, 0.0);
         let halves = &self.halves[p * n..(p + 1) * n];
         match isa {
             #[cfg(target_arch = "x86_64")]
@@ -200,40 +190,38 @@ pub(crate) fn interleave(
     }
 }
 
-/// `accs[i][lane] = sum_k us[i][k] rows[k][lane]` for every image `i`, from
-/// widened panel rows; the same operations and order as [`Panels::panel`].
-pub(crate) fn batch(isa: Isa, rows: &[f32], us: &[&[f32]], accs: &mut [Lanes]) {
-    let mut i = 0;
-    #[cfg(target_arch = "x86_64")]
-    if isa == Isa::Avx512 {
-        while i + BLOCK512 <= us.len() {
-            let u: &[&[f32]; BLOCK512] = us[i..i + BLOCK512].try_into().unwrap();
-            let acc: &mut [Lanes; BLOCK512] = (&mut accs[i..i + BLOCK512]).try_into().unwrap();
-            // SAFETY: `detect` found AVX-512F
-            unsafe { x86::block_avx512(rows, u, acc) };
-            i += BLOCK512;
-        }
-    }
-    while !isa.is_avx512() && i + BLOCK <= us.len() {
-        let u: &[&[f32]; BLOCK] = us[i..i + BLOCK].try_into().unwrap();
-        let acc: &mut [Lanes; BLOCK] = (&mut accs[i..i + BLOCK]).try_into().unwrap();
-        match isa {
-            #[cfg(target_arch = "x86_64")]
+/// The U rows of up to [`BATCH`] images transposed for [`batch`]:
+/// `ut[t][i]` is component `t` of image `i`, zero for missing images.
+pub(crate) fn transpose_block(us: &[&[f32]], k: usize) -> Vec<[f32; BATCH]> {
+    (0..k).map(|t| std::array::from_fn(|i| us.get(i).map_or(0.0, |u| u[t]))).collect()
+}
+
+/// `accs[i][lane] = sum_t ut[t][i] rows[t][lane]` for the [`BATCH`] images
+/// of a block, from widened panel rows: the same operations and order as
+/// [`Panels::panel`].
+pub(crate) fn batch(isa: Isa, rows: &[f32], ut: &[[f32; BATCH]], accs: &mut [Lanes; BATCH]) {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `detect` found AVX-512F
+        Isa::Avx512 => unsafe { x86::block_avx512(rows, ut, accs) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => {
+            let (lo, hi) = accs.split_at_mut(BATCH / 2);
             // SAFETY: `detect` found AVX2
-            Isa::Avx2 => unsafe { x86::block_avx2(rows, u, acc) },
-            _ => block_portable(rows, u, acc),
+            unsafe {
+                x86::block_avx2(rows, ut, 0, lo.try_into().unwrap());
+                x86::block_avx2(rows, ut, BATCH / 2, hi.try_into().unwrap());
+            }
         }
-        i += BLOCK;
-    }
-    for (u, acc) in us[i..].iter().zip(&mut accs[i..]) {
-        match isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `detect` found AVX-512F
-            Isa::Avx512 => unsafe { x86::f32_avx512(rows, u, acc) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `detect` found AVX2
-            Isa::Avx2 => unsafe { x86::f32_avx2(rows, u, acc) },
-            Isa::Portable => f32_portable(rows, u, acc),
+        Isa::Portable => {
+            for (i, acc) in accs.iter_mut().enumerate() {
+                *acc = [0.0; LANES];
+                for (row, u) in rows.chunks_exact(LANES).zip(ut) {
+                    for (a, &x) in acc.iter_mut().zip(row) {
+                        *a += u[i] * x;
+                    }
+                }
+            }
         }
     }
 }
@@ -256,17 +244,11 @@ fn f16_portable(rows: &[f16], u: &[f32], acc: &mut Lanes) {
     }
 }
 
-fn block_portable(rows: &[f32], u: &[&[f32]; BLOCK], acc: &mut [Lanes; BLOCK]) {
-    for (ui, ai) in u.iter().zip(acc.iter_mut()) {
-        f32_portable(rows, ui, ai);
-    }
-}
-
 /// The kernels with intrinsics: one or two registers per 16 lanes, products
 /// rounded before the add as in the portable code.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Lanes, BLOCK, BLOCK512, LANES};
+    use super::{Lanes, BATCH, LANES};
     use half::f16;
     use std::arch::x86_64::*;
 
@@ -295,18 +277,16 @@ mod x86 {
     }
 
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn block_avx512(rows: &[f32], u: &[&[f32]; BLOCK512], acc: &mut [Lanes; BLOCK512]) {
-        let k = rows.len() / LANES;
-        let u: [&[f32]; BLOCK512] = u.map(|x| &x[..k]);
-        let mut a = [_mm512_setzero_ps(); BLOCK512];
-        for (t, row) in rows.chunks_exact(LANES).enumerate() {
+    pub(super) unsafe fn block_avx512(rows: &[f32], ut: &[[f32; BATCH]], acc: &mut [Lanes; BATCH]) {
+        let mut a = [_mm512_setzero_ps(); BATCH];
+        for (row, u) in rows.chunks_exact(LANES).zip(ut) {
             // SAFETY: a row is 16 f32
             let x = unsafe { _mm512_loadu_ps(row.as_ptr()) };
-            for i in 0..BLOCK512 {
-                a[i] = _mm512_add_ps(a[i], _mm512_mul_ps(_mm512_set1_ps(u[i][t]), x));
+            for i in 0..BATCH {
+                a[i] = _mm512_add_ps(a[i], _mm512_mul_ps(_mm512_set1_ps(u[i]), x));
             }
         }
-        for i in 0..BLOCK512 {
+        for i in 0..BATCH {
             // SAFETY: acc[i] holds 16 f32
             unsafe { _mm512_storeu_ps(acc[i].as_mut_ptr(), a[i]) };
         }
@@ -438,22 +418,21 @@ mod x86 {
         }
     }
 
+    /// Images `first .. first + 4` of a block.
     #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn block_avx2(rows: &[f32], u: &[&[f32]; BLOCK], acc: &mut [Lanes; BLOCK]) {
-        let k = rows.len() / LANES;
-        let u: [&[f32]; BLOCK] = u.map(|x| &x[..k]);
-        let mut lo = [_mm256_setzero_ps(); BLOCK];
-        let mut hi = [_mm256_setzero_ps(); BLOCK];
-        for (t, row) in rows.chunks_exact(LANES).enumerate() {
+    pub(super) unsafe fn block_avx2(rows: &[f32], ut: &[[f32; BATCH]], first: usize, acc: &mut [Lanes; 4]) {
+        let mut lo = [_mm256_setzero_ps(); 4];
+        let mut hi = [_mm256_setzero_ps(); 4];
+        for (row, u) in rows.chunks_exact(LANES).zip(ut) {
             // SAFETY: a row is 16 f32
             let (x0, x1) = unsafe { (_mm256_loadu_ps(row.as_ptr()), _mm256_loadu_ps(row.as_ptr().add(8))) };
-            for i in 0..BLOCK {
-                let b = _mm256_set1_ps(u[i][t]);
+            for i in 0..4 {
+                let b = _mm256_set1_ps(u[first + i]);
                 lo[i] = _mm256_add_ps(lo[i], _mm256_mul_ps(b, x0));
                 hi[i] = _mm256_add_ps(hi[i], _mm256_mul_ps(b, x1));
             }
         }
-        for i in 0..BLOCK {
+        for i in 0..4 {
             // SAFETY: acc[i] holds 16 f32
             unsafe {
                 _mm256_storeu_ps(acc[i].as_mut_ptr(), lo[i]);
@@ -492,10 +471,11 @@ mod tests {
             let p = Panels::new(&sv, k, half);
             for isa in Isa::available() {
                 let mut acc = [0f32; LANES];
-                let mut rows = Vec::new();
-                let mut accs = vec![[f32::NAN; LANES]; us.len()];
+                let mut rows = vec![0f32; k * LANES];
+                let mut accs = [[f32::NAN; LANES]; BATCH];
                 let mut four = [[f32::NAN; LANES]; 4];
                 let urefs: Vec<&[f32]> = us.iter().map(|u| u.as_slice()).collect();
+                let ut = transpose_block(&urefs, k);
                 for j in 0..texels {
                     if j % (4 * LANES) == 0 && (j / LANES + 4) * LANES <= texels.div_ceil(LANES) * LANES {
                         p.panels4(isa, j / LANES, &us[0], &mut four);
@@ -503,7 +483,7 @@ mod tests {
                     if j % LANES == 0 {
                         p.panel(isa, j / LANES, &us[0], &mut acc);
                         p.widen(isa, j / LANES, &mut rows);
-                        batch(isa, &rows, &urefs, &mut accs);
+                        batch(isa, &rows, &ut, &mut accs);
                     }
                     let one = texel(&sv[j * k..(j + 1) * k], &us[0]);
                     assert_eq!(acc[j % LANES].to_bits(), one.to_bits(), "{isa:?} texel {j} of {texels}, k = {k}");

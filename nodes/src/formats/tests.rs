@@ -188,8 +188,13 @@ fn whole_image_and_batched_decode_equal_random_access_bit_for_bit() {
                 let mut img = vec![f32::NAN; n];
                 let mut px = [0f32; 3];
                 for (i, &(v, l)) in pairs.iter().enumerate() {
-                    for pool in &pools {
-                        pool.install(|| d.decode_image(v, l, &mut img));
+                    // inside pools of 1 and 3 threads (work stealing), then from
+                    // this thread (the global pool's fixed per-thread shares)
+                    for pool in pools.iter().map(Some).chain([None]) {
+                        match pool {
+                            Some(pool) => pool.install(|| d.decode_image(v, l, &mut img)),
+                            None => d.decode_image(v, l, &mut img),
+                        }
                         let what = format!("{sc:?} {model:?} cosine {cosine} v{v} l{l}");
                         assert!(img.iter().all(|x| x.is_finite()), "{what}");
                         for j in 0..w * h {
