@@ -715,7 +715,7 @@ impl BtfSource for Dfmf {
         let threads = rayon::current_num_threads();
         if self.image_macs() < PARALLEL_MACS || threads == 1 {
             self.decode_panels(isa, r, l, 0, out);
-        } else if rayon::current_thread_index().is_none() && std::env::var_os("MESO_DECODE_STEAL").is_none() {
+        } else if rayon::current_thread_index().is_none() {
             // called from outside the pool: a fixed share per pool thread,
             // so each thread decodes the same texels every call and keeps
             // its part of the factors in its own cache
