@@ -27,7 +27,9 @@ pub struct Crack;
 
 impl Node for Crack {
     const KIND: &'static str = "Crack";
-    const VERSION: u32 = 2;
+    // 3: the tiled crack profile picks the deepest crack in the log domain
+    // (heights equal to version 2 up to rounding).
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Generate a procedural leather crack pattern (generalized Voronoi of polyline sites)";
     const INPUTS: &'static [Port] =
         &[Port::new("density", &["Image"], "site density (any size); default Perlin turbulence").optional()];

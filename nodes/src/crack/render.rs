@@ -44,6 +44,8 @@ struct Prep {
     points: Vec<[f64; 2]>,
     /// At least one (a point site is one degenerate segment).
     segs: Vec<Seg>,
+    /// The same segments with `a` relative to `cog`.
+    rel: Vec<Seg>,
     cog: [f64; 2],
     /// Bounding box of the polyline relative to `cog`.
     lo: [f64; 2],
@@ -369,9 +371,198 @@ fn lap(t: &mut Instant) -> f64 {
 /// One crack between a cell and its neighbour `c`.
 struct Edge {
     c: u32,
-    /// Depth times the smaller presence of the two sites.
-    depth: f64,
+    /// Log of the depth times the smaller presence of the two sites
+    /// (`-inf` for no crack).
+    ln_depth: f64,
     sigma: f64,
+}
+
+/// Side of the square texel tiles of the profile stage.
+const TILE: usize = 8;
+
+/// What the profile stage reads: the cells, the prepared sites and each
+/// cell's candidate cracks `edges[start[a]..start[a + 1]]`.
+struct ProfileCtx<'a> {
+    dom: Domain,
+    cells: &'a [u32],
+    prep: &'a [Prep],
+    start: &'a [usize],
+    edges: &'a [Edge],
+}
+
+/// Per-tile scratch, structure of arrays over the texels of one cell in
+/// the tile (`x`, `y`: texel centres), so the inner loops vectorize.
+#[derive(Default)]
+struct TileScratch {
+    /// Texel indices in the tile, grouped by cell (`groups`: cell, range).
+    order: Vec<usize>,
+    groups: Vec<(u32, usize, usize)>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    /// Offsets to the current site's centre, then its nearest vector.
+    rx: Vec<f64>,
+    ry: Vec<f64>,
+    l2: Vec<f64>,
+    vx: Vec<f64>,
+    vy: Vec<f64>,
+    /// Own site: `F_a` and `k_a * grad d_a`.
+    fa: Vec<f64>,
+    gx: Vec<f64>,
+    gy: Vec<f64>,
+    /// Largest `ln(depth) - s^2 / (2 sigma^2)` so far.
+    key: Vec<f64>,
+}
+
+/// `p - cog` for every texel of the group along one axis, wrapped to the
+/// nearest periodic image as [`Domain::delta`] does: when the whole group
+/// maps to one image (all but tiny domains) that is one shift for all.
+fn offsets(p: &[f64], cog: f64, n: Option<f64>, out: &mut Vec<f64>) {
+    out.clear();
+    let Some(n) = n else {
+        out.extend(p.iter().map(|&v| v - cog));
+        return;
+    };
+    let (lo, hi) = p.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let d0 = wrap(lo - cog, n);
+    if d0 > -0.5 * n && d0 + (hi - lo) < 0.5 * n {
+        let shift = d0 - (lo - cog);
+        out.extend(p.iter().map(|&v| (v - cog) + shift));
+    } else {
+        out.extend(p.iter().map(|&v| wrap(v - cog, n)));
+    }
+}
+
+/// Squared distance from the offsets `rx, ry` (relative to the site's
+/// centre) to the polyline, and the vector from its nearest point: the
+/// first segment attaining the minimum wins, as in [`polyline_distance`].
+fn nearest_batch(segs: &[Seg], s: &mut TileScratch) {
+    let k = s.rx.len();
+    s.l2.clear();
+    s.l2.resize(k, f64::INFINITY);
+    s.vx.clear();
+    s.vx.resize(k, 0.0);
+    s.vy.clear();
+    s.vy.resize(k, 0.0);
+    for g in segs {
+        for i in 0..k {
+            let r = [s.rx[i] - g.a[0], s.ry[i] - g.a[1]];
+            let t = ((r[0] * g.u[0] + r[1] * g.u[1]) * g.inv).clamp(0.0, 1.0);
+            let v = [r[0] - t * g.u[0], r[1] - t * g.u[1]];
+            let l2 = v[0] * v[0] + v[1] * v[1];
+            let better = l2 < s.l2[i];
+            s.l2[i] = if better { l2 } else { s.l2[i] };
+            s.vx[i] = if better { v[0] } else { s.vx[i] };
+            s.vy[i] = if better { v[1] } else { s.vy[i] };
+        }
+    }
+}
+
+/// Distance between the intervals `[p0, p1]` (texel centres) and
+/// `cog + [lo, hi]` along one axis, over all periodic images when `n` is
+/// `Some(period)`: a lower bound of the distance from any of the texels to
+/// the polyline's bounding box.
+fn interval_gap(p0: f64, p1: f64, cog: f64, lo: f64, hi: f64, n: Option<f64>) -> f64 {
+    let d = 0.5 * (p0 + p1) - cog - 0.5 * (lo + hi);
+    let d = n.map_or(d, |n| wrap(d, n));
+    (d.abs() - 0.5 * (p1 - p0) - 0.5 * (hi - lo)).max(0.0)
+}
+
+/// The crack profile of one tile (`rows` holds the tile's band of rows).
+///
+/// Each texel takes the deepest profile over the candidate cracks of its own
+/// cell (a maximum of continuous functions, so no seams where the nearest
+/// crack changes inside a cell). The candidates are tried for all of a
+/// cell's texels in the tile at once; one is skipped without its polyline
+/// distances when a lower bound from its bounding box puts all of them
+/// beyond 3 sigma (`|grad F_a - grad F_c| <= 2`), which only saves work.
+/// The deepest profile is picked in the log domain, `ln(depth) - s^2 / (2
+/// sigma^2)`, so only one `exp` per texel is needed.
+fn profile_tile(ctx: &ProfileCtx, x0: usize, y0: usize, rows: &mut [f32], s: &mut TileScratch) {
+    let (dom, prep) = (&ctx.dom, ctx.prep);
+    let w = dom.w;
+    let (bw, bh) = (TILE.min(w - x0), rows.len() / w);
+    let period = |n: usize| if dom.periodic { Some(n as f64) } else { None };
+    // Group the tile's texels by cell, cells in order of first appearance.
+    s.order.clear();
+    s.groups.clear();
+    for ty in 0..bh {
+        for tx in 0..bw {
+            let a = ctx.cells[(y0 + ty) * w + x0 + tx];
+            if a != NONE && !s.groups.iter().any(|g| g.0 == a) {
+                s.groups.push((a, 0, 0));
+            }
+        }
+    }
+    for gi in 0..s.groups.len() {
+        let a = s.groups[gi].0;
+        let first = s.order.len();
+        for ty in 0..bh {
+            for tx in 0..bw {
+                if ctx.cells[(y0 + ty) * w + x0 + tx] == a {
+                    s.order.push(ty * bw + tx);
+                }
+            }
+        }
+        s.groups[gi] = (a, first, s.order.len());
+    }
+    for gi in 0..s.groups.len() {
+        let (a, first, last) = s.groups[gi];
+        let sa = &prep[a as usize];
+        s.x.clear();
+        s.y.clear();
+        for &i in &s.order[first..last] {
+            s.x.push((x0 + i % bw) as f64 + 0.5);
+            s.y.push((y0 + i / bw) as f64 + 0.5);
+        }
+        let k = s.x.len();
+        offsets(&s.x, sa.cog[0], period(dom.w), &mut s.rx);
+        offsets(&s.y, sa.cog[1], period(dom.h), &mut s.ry);
+        nearest_batch(&sa.rel, s);
+        s.fa.clear();
+        s.gx.clear();
+        s.gy.clear();
+        for i in 0..k {
+            let da = s.l2[i].sqrt();
+            let fa = (s.l2[i] + sa.weight).sqrt();
+            // k_a * grad d_a = v / F_a (zero on the polyline).
+            let inv = if da > 1e-12 { 1.0 / fa } else { 0.0 };
+            s.fa.push(fa);
+            s.gx.push(s.vx[i] * inv);
+            s.gy.push(s.vy[i] * inv);
+        }
+        let max_fa = s.fa.iter().copied().fold(0.0, f64::max);
+        let (xl, xh) = s.x.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+        let (yl, yh) = s.y.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+        s.key.clear();
+        s.key.resize(k, f64::NEG_INFINITY);
+        for e in &ctx.edges[ctx.start[a as usize]..ctx.start[a as usize + 1]] {
+            let sc = &prep[e.c as usize];
+            let ex = interval_gap(xl, xh, sc.cog[0], sc.lo[0], sc.hi[0], period(dom.w));
+            let ey = interval_gap(yl, yh, sc.cog[1], sc.lo[1], sc.hi[1], period(dom.h));
+            let lim = max_fa + 6.0 * e.sigma;
+            if ex * ex + ey * ey + sc.weight > lim * lim || e.ln_depth == f64::NEG_INFINITY {
+                continue;
+            }
+            offsets(&s.x, sc.cog[0], period(dom.w), &mut s.rx);
+            offsets(&s.y, sc.cog[1], period(dom.h), &mut s.ry);
+            nearest_batch(&sc.rel, s);
+            let (cut, half_inv) = (3.0 * e.sigma, 0.5 / (e.sigma * e.sigma));
+            for i in 0..k {
+                let dc = s.l2[i].sqrt();
+                let fc = (s.l2[i] + sc.weight).sqrt();
+                let inv = if dc > 1e-12 { 1.0 / fc } else { 0.0 };
+                let g = [s.gx[i] - s.vx[i] * inv, s.gy[i] - s.vy[i] * inv];
+                let gn = (g[0] * g[0] + g[1] * g[1]).sqrt().max(0.5);
+                let d = (s.fa[i] - fc).abs() / gn;
+                let key = if d > cut { f64::NEG_INFINITY } else { e.ln_depth - d * d * half_inv };
+                s.key[i] = s.key[i].max(key);
+            }
+        }
+        for (&i, &key) in s.order[first..last].iter().zip(&s.key) {
+            let v = if key == f64::NEG_INFINITY { 0.0 } else { -key.exp() };
+            rows[(i / bw) * w + x0 + i % bw] = v as f32;
+        }
+    }
 }
 
 /// The height field of one scale's sites (before blur and amount).
@@ -395,7 +586,8 @@ fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut Rend
             } else {
                 s.points.windows(2).map(|q| Seg::new(q[0], q[1])).collect()
             };
-            Prep { points: s.points.clone(), segs, cog, lo, hi, presence: s.presence, weight: 0.0 }
+            let rel = segs.iter().map(|g| Seg { a: [g.a[0] - cog[0], g.a[1] - cog[1]], u: g.u, inv: g.inv }).collect();
+            Prep { points: s.points.clone(), segs, rel, cog, lo, hi, presence: s.presence, weight: 0.0 }
         })
         .collect();
     let total_presence: f64 = prep.iter().map(|p| p.presence).sum();
@@ -432,52 +624,16 @@ fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut Rend
         .map(|(a, c)| {
             let (sa, sc) = (&prep[a], &prep[c as usize]);
             let (depth, sigma) = crack_depth(dom.dist(sa.cog, sc.cog), spacing, sp);
-            Edge { c, depth: depth * sa.presence.min(sc.presence), sigma }
+            Edge { c, ln_depth: (depth * sa.presence.min(sc.presence)).ln(), sigma }
         })
         .collect();
     times.adjacency += lap(&mut clock);
 
-    // Each texel takes the deepest profile over the candidate cracks of its
-    // own cell (a minimum of continuous functions, so no seams where the
-    // nearest crack changes inside a cell). A neighbour is skipped without its polyline
-    // distance when a lower bound from its bounding box puts the texel
-    // beyond 3 sigma (`|grad F_a - grad F_c| <= 2`).
     let mut out = vec![0.0f32; n];
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, o) in row.iter_mut().enumerate() {
-            let a = cells[y * w + x];
-            if a == NONE {
-                continue;
-            }
-            let sa = &prep[a as usize];
-            let p = [x as f64 + 0.5, y as f64 + 0.5];
-            let (da, ga) = polyline_distance(&dom, p, sa);
-            let fa = (da * da + sa.weight).sqrt();
-            let ka = if fa > 0.0 { da / fa } else { 1.0 };
-            let mut best = 0.0f64;
-            for e in &edges[start[a as usize]..start[a as usize + 1]] {
-                let sc = &prep[e.c as usize];
-                // Skip when the distance to the site's bounding box already
-                // gives sqrt(d_c^2 + w_c) > fa + 6 sigma.
-                let lim = fa + 6.0 * e.sigma;
-                let dd = dom.delta(p, sc.cog);
-                let ex = (sc.lo[0] - dd[0]).max(dd[0] - sc.hi[0]).max(0.0);
-                let ey = (sc.lo[1] - dd[1]).max(dd[1] - sc.hi[1]).max(0.0);
-                if ex * ex + ey * ey + sc.weight > lim * lim {
-                    continue;
-                }
-                let (dc, gc) = polyline_distance(&dom, p, sc);
-                let fc = (dc * dc + sc.weight).sqrt();
-                let kc = if fc > 0.0 { dc / fc } else { 1.0 };
-                let g = [ga[0] * ka - gc[0] * kc, ga[1] * ka - gc[1] * kc];
-                let gn = (g[0] * g[0] + g[1] * g[1]).sqrt().max(0.5);
-                let s = (fa - fc).abs() / gn;
-                if s > 3.0 * e.sigma {
-                    continue;
-                }
-                best = best.min(-e.depth * (-s * s / (2.0 * e.sigma * e.sigma)).exp());
-            }
-            *o = best as f32;
+    let ctx = ProfileCtx { dom, cells: &cells, prep: &prep, start: &start, edges: &edges };
+    out.par_chunks_mut(w * TILE).enumerate().for_each_init(TileScratch::default, |scratch, (band, rows)| {
+        for x0 in (0..w).step_by(TILE) {
+            profile_tile(&ctx, x0, band * TILE, rows, scratch);
         }
     });
     times.profile += lap(&mut clock);
