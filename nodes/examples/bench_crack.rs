@@ -84,16 +84,16 @@ fn main() {
     println!("512x512 two-scale (400 + 1600 sites): distribute {t_sites:.1} ms, render {t_render:.1} ms, generate total {t_all:.1} ms (target <= 100 ms)");
     assert_eq!(height, pattern.height);
     // Stage breakdown: the fastest run of each stage over `runs` renders.
-    let mut st = [f64::INFINITY; 7];
+    let mut st = [f64::INFINITY; 6];
     for _ in 0..runs {
         let (_, t): (_, RenderTimings) = render_timed(&sites, &params).unwrap();
-        for (b, v) in st.iter_mut().zip([t.fade, t.rasterize, t.voronoi, t.adjacency, t.profile, t.blur, t.sum]) {
+        for (b, v) in st.iter_mut().zip([t.rasterize, t.voronoi, t.adjacency, t.profile, t.blur, t.sum]) {
             *b = b.min(v);
         }
     }
     println!(
         "render stages (best of {runs}, both scales): rasterize {:.1} ms, voronoi (labelled EDT) {:.1} ms, adjacency {:.1} ms, profile {:.1} ms, blur {:.1} ms, sum {:.1} ms",
-        st[1], st[2], st[3], st[4], st[5], st[6]
+        st[0], st[1], st[2], st[3], st[4], st[5]
     );
     let cpu_new = cpu_per_run(20, || render(&sites, &params).unwrap());
     let cpu_gen = cpu_per_run(20, || generate(&params, None).unwrap());

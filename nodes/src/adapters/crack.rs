@@ -60,7 +60,9 @@ pub struct CrackMorphParams {
 
 impl Node for CrackMorph {
     const KIND: &'static str = "CrackMorph";
-    const VERSION: u32 = 2;
+    // 3: unmatched sites split off or merge into their nearest matched
+    // site instead of fading by a power weight.
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Morph between two crack patterns (Hungarian site correspondence) at t in [0, 1]";
     const INPUTS: &'static [Port] = &[
         Port::new("from", &["CrackPattern"], "pattern at t = 0"),
@@ -88,7 +90,8 @@ pub struct CrackFit;
 
 impl Node for CrackFit {
     const KIND: &'static str = "CrackFit";
-    const VERSION: u32 = 2;
+    // 3: the fitted field comes from the version 3 `Crack` render.
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Fit a crack pattern to a height map (watershed cells, medial-axis polyline sites)";
     const INPUTS: &'static [Port] = &[Port::new("heightmap", &["Image"], "a height map (first channel)")];
     const OUTPUTS: &'static [Port] = &[

@@ -2,8 +2,8 @@
 //! (Felzenszwalb-Huttenlocher lower envelope of parabolas), optionally
 //! periodic. It computes, for every texel `p`, `min_q |p - q|^2 + f(q)` over
 //! the seed texels `q` and the label of the minimizing seed, so `f = 0` gives
-//! the Voronoi diagram of the seeds and `f = w_i` the power diagram (used to
-//! fade sites in and out during a morph). Rows and columns are independent
+//! the Voronoi diagram of the seeds and `f = w_i` the power diagram. Rows
+//! and columns are independent
 //! 1D problems, run in parallel; every output is independent of the thread count.
 
 use rayon::prelude::*;

@@ -214,9 +214,9 @@ impl CrackParams {
 }
 
 /// A Voronoi site: a polyline (one point = a point site; coincident points =
-/// a zero-length polyline) of one scale. `presence < 1` marks a site that is
-/// fading in or out during a morph: its cell is shrunk by a power weight and
-/// its cracks are scaled by `presence` (see [`render`]).
+/// a zero-length polyline) of one scale. `presence` is its weight in the
+/// mean site spacing, so in the depth of every crack: `< 1` for a site that
+/// splits off or merges into another during a morph (see [`morph`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Site {
@@ -224,7 +224,7 @@ pub struct Site {
     pub scale: usize,
     /// Vertices in texel coordinates; never empty.
     pub points: Vec<[f64; 2]>,
-    /// In `[0, 1]`; 1 for every generated or fitted site.
+    /// Weight in the mean spacing, in `[0, 1]`; 1 for every generated or fitted site.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub presence: f64,
 }

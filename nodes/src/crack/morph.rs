@@ -3,10 +3,16 @@
 //! injective map minimizing `sum d(a_i, b_f(i))` with
 //! `d(a, b) = lambda |cog(a) - cog(b)| + (1 - lambda) d_s(a, b)` (Hungarian
 //! algorithm), then each pair moves its centre of gravity linearly and blends
-//! its polyline shape. Sites without a partner fade: their `presence` runs
-//! from 1 to 0 (A's leftovers) or 0 to 1 (B's), which shrinks their cells to
-//! nothing by a power weight and scales their cracks (see `render`), so the
-//! height field changes continuously in `t`.
+//! its polyline shape. Sites without a partner split off or merge into the
+//! matched site nearest to them: one of B's leftovers starts at t = 0 as a
+//! copy of its parent's A site and blends into its own shape and place, one
+//! of A's leftovers blends from its own into the B site of its parent, so a
+//! new crack opens with a depth growing from zero (the depth follows the
+//! distance of the two centres) and the parent's cracks are drawn by both
+//! halves. Their `presence`, their weight in the mean spacing (so in every
+//! crack's depth), runs from 0 to 1 (B's) or 1 to 0 (A's). Every site thus
+//! moves linearly in `t` and the height field changes by `O(dt)` per step,
+//! up to texels that change owner at a crack junction.
 //!
 //! The shape distance `d_s` is a simpler stand-in for Sederberg-Greenwood:
 //! the mean distance between the two polylines sampled at `shape_samples`
@@ -41,9 +47,9 @@ impl Default for MorphParams {
 pub struct ScaleMatch {
     /// `(a index, b index, b reversed)`.
     pub pairs: Vec<(usize, usize, bool)>,
-    /// Sites of A that fade out.
+    /// Sites of A that merge into the matched site nearest to them.
     pub a_only: Vec<usize>,
-    /// Sites of B that fade in.
+    /// Sites of B that split off the matched site nearest to them.
     pub b_only: Vec<usize>,
     /// The minimized total `sum d(a_i, b_f(i))`.
     pub cost: f64,
@@ -202,6 +208,27 @@ fn blend(dom: &Domain, a: &Site, b: &Site, reversed: bool, t: f64) -> Site {
     Site { scale: a.scale, points, presence: 1.0 }
 }
 
+/// The partner (second element) of the matched site whose centre is nearest
+/// to `s` (ties: the first).
+fn parent<'a>(dom: &Domain, s: &Site, matched: impl Iterator<Item = (&'a Site, usize)>) -> Option<usize> {
+    let c = s.cog();
+    let mut best: Option<(f64, usize)> = None;
+    for (m, partner) in matched {
+        let d = dom.dist(c, m.cog());
+        if best.is_none_or(|b| d < b.0) {
+            best = Some((d, partner));
+        }
+    }
+    best.map(|b| b.1)
+}
+
+/// `s` at weight `w` on its way into `into`: `s` itself at `w = 1`, a copy
+/// of `into`'s shape and place at `w = 0`.
+fn merge_into(dom: &Domain, s: &Site, into: &Site, w: f64) -> Site {
+    let (_, rev) = shape_distance(s, into, 9);
+    blend(dom, s, into, rev, 1.0 - w)
+}
+
 fn blend_scale(a: &ScaleParams, b: &ScaleParams, t: f64, sites: usize) -> ScaleParams {
     ScaleParams {
         sites,
@@ -246,11 +273,23 @@ pub fn morph_with(
         for &(i, j, rev) in &m.pairs {
             sites.push(blend(&dom, &a.sites[i], &b.sites[j], rev, t));
         }
+        // A leftover without any partner in its scale (one pattern has no
+        // sites) keeps its shape and only changes its weight.
         for &i in &m.a_only {
-            sites.push(Site { presence: a.sites[i].presence * (1.0 - t), ..a.sites[i].clone() });
+            let s = &a.sites[i];
+            let site = match parent(&dom, s, m.pairs.iter().map(|&(i, j, _)| (&a.sites[i], j))) {
+                Some(j) => merge_into(&dom, s, &b.sites[j], 1.0 - t),
+                None => s.clone(),
+            };
+            sites.push(Site { presence: s.presence * (1.0 - t), ..site });
         }
         for &j in &m.b_only {
-            sites.push(Site { presence: b.sites[j].presence * t, ..b.sites[j].clone() });
+            let s = &b.sites[j];
+            let site = match parent(&dom, s, m.pairs.iter().map(|&(i, j, _)| (&b.sites[j], i))) {
+                Some(i) => merge_into(&dom, s, &a.sites[i], t),
+                None => s.clone(),
+            };
+            sites.push(Site { presence: s.presence * t, ..site });
         }
         scales.push(blend_scale(&a.params.scales[k], &b.params.scales[k], t, sites.len() - start));
     }
@@ -332,50 +371,29 @@ mod tests {
         frames.windows(2).map(|w| rms(&w[0], &w[1])).fold(0.0, f64::max)
     }
 
-    /// Heights of the `n`-step sequence; with `pop`, fading sites jump
-    /// between absent and present at presence 1/2 instead of fading.
-    fn sequence(a: &CrackPattern, b: &CrackPattern, corr: &Correspondence, n: usize, pop: bool) -> Vec<crate::Image> {
-        (0..=n)
-            .map(|k| {
-                let f = morph_with(a, b, corr, k as f64 / n as f64).unwrap();
-                if !pop {
-                    return f.height;
-                }
-                let sites: Vec<Site> = f
-                    .sites
-                    .iter()
-                    .map(|s| Site { presence: if s.presence >= 0.5 { 1.0 } else { 0.0 }, ..s.clone() })
-                    .collect();
-                render(&sites, &f.params).unwrap()
-            })
-            .collect()
+    /// Heights of the `n`-step sequence.
+    fn sequence(a: &CrackPattern, b: &CrackPattern, corr: &Correspondence, n: usize) -> Vec<crate::Image> {
+        (0..=n).map(|k| morph_with(a, b, corr, k as f64 / n as f64).unwrap().height).collect()
     }
 
     #[test]
-    fn per_step_change_is_bounded_and_a_popping_morph_breaks_the_bound() {
-        // Matched sites only: the per-step RMS change is at most C / N of the
-        // endpoint difference (measured 2.5 / N to 3.0 / N for N = 8..32).
-        let (a, b) = (pattern(1, 20, 0.0), pattern(2, 20, 60.0));
-        let corr = match_sites(&a, &b, &MorphParams::default()).unwrap();
-        let total = rms(&a.height, &b.height);
-        for n in [8, 16, 32] {
-            let s = max_step(&sequence(&a, &b, &corr, n, false));
-            assert!(s <= 4.0 * total / n as f64, "{n} steps: largest step {s} vs endpoints {total}");
+    fn per_step_change_shrinks_linearly_with_the_step() {
+        // Matched sites only, six sites splitting off (20 -> 26) and six
+        // merging (26 -> 20): the largest RMS change between consecutive
+        // frames halves with the step (a jump of whole crack depths where
+        // cells change owner would make it shrink like 1 / sqrt(N) only).
+        let cases = [(pattern(1, 20, 0.0), pattern(2, 20, 60.0)), (pattern(1, 20, 0.0), pattern(2, 26, 60.0))];
+        let cases = cases.into_iter().chain([(pattern(2, 26, 60.0), pattern(1, 20, 0.0))]);
+        for (a, b) in cases {
+            let corr = match_sites(&a, &b, &MorphParams::default()).unwrap();
+            let total = rms(&a.height, &b.height);
+            let steps: Vec<f64> = [8, 16, 32].iter().map(|&n| max_step(&sequence(&a, &b, &corr, n))).collect();
+            let label = format!("{} -> {} sites: steps {steps:?}, endpoints {total}", a.sites.len(), b.sites.len());
+            assert!(steps[1] <= 0.6 * steps[0] && steps[2] <= 0.6 * steps[1], "{label}");
+            assert!(steps[2] <= 4.0 * total / 32.0, "{label}");
+            let seq = sequence(&a, &b, &corr, 8);
+            assert!(seq[0] == a.height && seq[8] == b.height);
         }
-        // Six sites fade in: cells of fading sites carve the full sites'
-        // cracks at their texel borders, which flip as the borders move, so
-        // the bound is C / sqrt(N) (measured 1.0 / sqrt(N)). A morph whose
-        // sites pop in at t = 1/2 breaks it by far.
-        let b = pattern(2, 26, 60.0);
-        let corr = match_sites(&a, &b, &MorphParams::default()).unwrap();
-        let total = rms(&a.height, &b.height);
-        let bound = |n: usize| 1.5 * total / (n as f64).sqrt();
-        for n in [8, 16, 32] {
-            let s = max_step(&sequence(&a, &b, &corr, n, false));
-            assert!(s <= bound(n), "{n} steps: largest step {s} vs endpoints {total}");
-        }
-        let popping = max_step(&sequence(&a, &b, &corr, 32, true));
-        assert!(popping > 1.5 * bound(32), "popping morph: largest step {popping} vs bound {}", bound(32));
     }
 
     #[test]
@@ -413,7 +431,7 @@ mod tests {
 
     #[test]
     fn coincident_and_zero_length_sites_huge_counts_and_thread_independence() {
-        // Coincident sites and zero-length polylines match, fade and render finitely.
+        // Coincident sites and zero-length polylines match, merge and render finitely.
         let mut a = pattern(8, 6, 0.0);
         a.sites.push(a.sites[0].clone());
         a.sites.push(Site::new(0, vec![[20.0, 20.0], [20.0, 20.0]]));
@@ -427,7 +445,7 @@ mod tests {
         };
         let (one, two) = (run(1), run(2));
         assert!(one.height.find_non_finite().is_none());
-        assert_eq!(one, two, "fading frames do not depend on the thread count");
+        assert_eq!(one, two, "merging frames do not depend on the thread count");
         // Too many site pairs to match: a budget error before any cost is computed.
         let many = |n: usize| CrackPattern {
             sites: (0..n).map(|i| Site::new(0, vec![[(i % 64) as f64, (i / 64 % 64) as f64]])).collect(),

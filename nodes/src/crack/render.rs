@@ -11,11 +11,14 @@
 //! The profile is drawn with sub-texel accuracy: the distance of a texel to
 //! the border between sites `a` and `c` is estimated to first order as
 //! `|F_a - F_c| / |grad F_a - grad F_c|`, where `F` is the exact distance to
-//! the polyline (for a site with power weight `w`, `sqrt(d^2 + w)`); for two
-//! point sites this is exact on the line through them, with a second-order
-//! error elsewhere. Since the profile is a continuous function of the site
-//! geometry (only the choice of candidate neighbours is discrete), moving
-//! sites change the field continuously.
+//! the polyline; for two point sites this is exact on the line through
+//! them, with a second-order error elsewhere. Since the profile is a
+//! continuous function of the site geometry (only the choice of candidate
+//! neighbours is discrete), moving sites change the field continuously.
+//!
+//! A site's `presence` only weighs it in the mean site spacing (so in every
+//! crack's depth): a morph lets sites split off or merge into a partner, and
+//! counts them fractionally meanwhile (see `morph`).
 
 use super::edt::{edt, NONE};
 use super::{check_sites, CrackError, CrackParams, ScaleParams, Site};
@@ -42,17 +45,14 @@ impl Seg {
 /// Geometry of one site prepared for rendering.
 struct Prep {
     points: Vec<[f64; 2]>,
-    /// At least one (a point site is one degenerate segment).
-    segs: Vec<Seg>,
-    /// The same segments with `a` relative to `cog`.
+    /// At least one (a point site is one degenerate segment), with `a`
+    /// relative to `cog`.
     rel: Vec<Seg>,
     cog: [f64; 2],
     /// Bounding box of the polyline relative to `cog`.
     lo: [f64; 2],
     hi: [f64; 2],
     presence: f64,
-    /// Power weight of the site's seeds: 0 for fully present sites.
-    weight: f64,
 }
 
 #[derive(Clone, Copy)]
@@ -106,37 +106,11 @@ fn nearest_on_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
     [a[0] + t * ux, a[1] + t * uy]
 }
 
-/// Distance from `p` to the polyline and the unit vector from its nearest
-/// point towards `p` (zero when `p` lies on it). Periodic domains take the
-/// image of `p` nearest to `cog`.
-fn polyline_distance(dom: &Domain, p: [f64; 2], s: &Prep) -> (f64, [f64; 2]) {
-    let d = dom.delta(p, s.cog);
-    let p = [s.cog[0] + d[0], s.cog[1] + d[1]];
-    let mut best = (f64::INFINITY, [0.0, 0.0]);
-    for g in &s.segs {
-        let r = [p[0] - g.a[0], p[1] - g.a[1]];
-        let t = ((r[0] * g.u[0] + r[1] * g.u[1]) * g.inv).clamp(0.0, 1.0);
-        let v = [r[0] - t * g.u[0], r[1] - t * g.u[1]];
-        let l2 = v[0] * v[0] + v[1] * v[1];
-        if l2 < best.0 {
-            best = (l2, v);
-        }
-    }
-    let (l2, v) = best;
-    let l = l2.sqrt();
-    if l > 1e-12 {
-        let inv = 1.0 / l;
-        (l, [v[0] * inv, v[1] * inv])
-    } else {
-        (0.0, [0.0, 0.0])
-    }
-}
-
 /// Marks the texels whose centres lie within half a texel of the polyline
 /// as seeds of site `id`. Where polylines overlap, the texel goes to the
-/// lowest `d^2 + weight` (`d` from its centre to the polyline), then the
-/// lower id, so claims change continuously with the weights; a polyline that
-/// covers no texel centre still claims the texel holding its first vertex.
+/// lowest `d^2` (`d` from its centre to the polyline), then the lower id; a
+/// polyline that covers no texel centre still claims the texel holding its
+/// first vertex.
 fn rasterize(dom: &Domain, s: &Prep, id: u32, f: &mut [f64], lab: &mut [u32], key: &mut [f64]) {
     let (w, h) = (dom.w as i64, dom.h as i64);
     let claim = |x: i64, y: i64, d2: f64, f: &mut [f64], lab: &mut [u32], key: &mut [f64]| -> bool {
@@ -148,10 +122,9 @@ fn rasterize(dom: &Domain, s: &Prep, id: u32, f: &mut [f64], lab: &mut [u32], ke
             (x, y)
         };
         let j = (y * w + x) as usize;
-        let k = d2 + s.weight;
-        if k < key[j] || (k == key[j] && id < lab[j]) {
-            key[j] = k;
-            f[j] = s.weight;
+        if d2 < key[j] || (d2 == key[j] && id < lab[j]) {
+            key[j] = d2;
+            f[j] = 0.0;
             lab[j] = id;
         }
         true
@@ -318,36 +291,9 @@ fn ring2((start, list): (Vec<usize>, Vec<u32>)) -> (Vec<usize>, Vec<u32>) {
     (s2, lists.into_iter().flatten().collect())
 }
 
-/// The largest distance from a texel centre to the nearest of the sites
-/// `full` (exact polyline distances, the candidates being the texel's
-/// Voronoi cell and its neighbours): a continuous function of the sites.
-fn covering_radius(dom: &Domain, prep: &[Prep], full: &[usize]) -> f64 {
-    let (f, lab) = seeds(dom, prep, full.iter().copied());
-    let cells = edt(dom.w, dom.h, &f, &lab, dom.periodic).label;
-    let (start, list) = adjacency(dom, &cells, prep.len());
-    (0..dom.h)
-        .into_par_iter()
-        .map(|y| {
-            let mut worst = 0.0f64;
-            for x in 0..dom.w {
-                let a = cells[y * dom.w + x] as usize;
-                let p = [x as f64 + 0.5, y as f64 + 0.5];
-                let mut d = polyline_distance(dom, p, &prep[a]).0;
-                for &c in &list[start[a]..start[a + 1]] {
-                    d = d.min(polyline_distance(dom, p, &prep[c as usize]).0);
-                }
-                worst = worst.max(d);
-            }
-            worst
-        })
-        .reduce(|| 0.0, f64::max)
-}
-
 /// Wall-clock milliseconds spent in the stages of [`render_timed`], summed over scales.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct RenderTimings {
-    /// Power weights of fading sites (only when some `presence < 1`).
-    pub fade: f64,
     /// Polylines to labelled seed texels.
     pub rasterize: f64,
     /// Labelled distance transform (the generalized Voronoi cells).
@@ -371,8 +317,7 @@ fn lap(t: &mut Instant) -> f64 {
 /// One crack between a cell and its neighbour `c`.
 struct Edge {
     c: u32,
-    /// Log of the depth times the smaller presence of the two sites
-    /// (`-inf` for no crack).
+    /// Log of the depth (`-inf` for no crack).
     ln_depth: f64,
     sigma: f64,
 }
@@ -523,10 +468,9 @@ fn profile_tile(ctx: &ProfileCtx, x0: usize, y0: usize, rows: &mut [f32], s: &mu
         s.gy.clear();
         for i in 0..k {
             let da = s.l2[i].sqrt();
-            let fa = (s.l2[i] + sa.weight).sqrt();
-            // k_a * grad d_a = v / F_a (zero on the polyline).
-            let inv = if da > 1e-12 { 1.0 / fa } else { 0.0 };
-            s.fa.push(fa);
+            // The unit gradient of d_a (zero on the polyline).
+            let inv = if da > 1e-12 { 1.0 / da } else { 0.0 };
+            s.fa.push(da);
             s.gx.push(s.vx[i] * inv);
             s.gy.push(s.vy[i] * inv);
         }
@@ -540,7 +484,7 @@ fn profile_tile(ctx: &ProfileCtx, x0: usize, y0: usize, rows: &mut [f32], s: &mu
             let ex = interval_gap(xl, xh, sc.cog[0], sc.lo[0], sc.hi[0], period(dom.w));
             let ey = interval_gap(yl, yh, sc.cog[1], sc.lo[1], sc.hi[1], period(dom.h));
             let lim = max_fa + 6.0 * e.sigma;
-            if ex * ex + ey * ey + sc.weight > lim * lim || e.ln_depth == f64::NEG_INFINITY {
+            if ex * ex + ey * ey > lim * lim || e.ln_depth == f64::NEG_INFINITY {
                 continue;
             }
             offsets(&s.x, sc.cog[0], period(dom.w), &mut s.rx);
@@ -548,9 +492,8 @@ fn profile_tile(ctx: &ProfileCtx, x0: usize, y0: usize, rows: &mut [f32], s: &mu
             nearest_batch(&sc.rel, s);
             let (cut, half_inv) = (3.0 * e.sigma, 0.5 / (e.sigma * e.sigma));
             for i in 0..k {
-                let dc = s.l2[i].sqrt();
-                let fc = (s.l2[i] + sc.weight).sqrt();
-                let inv = if dc > 1e-12 { 1.0 / fc } else { 0.0 };
+                let fc = s.l2[i].sqrt();
+                let inv = if fc > 1e-12 { 1.0 / fc } else { 0.0 };
                 let g = [s.gx[i] - s.vx[i] * inv, s.gy[i] - s.vy[i] * inv];
                 let gn = (g[0] * g[0] + g[1] * g[1]).sqrt().max(0.5);
                 let d = (s.fa[i] - fc).abs() / gn;
@@ -570,9 +513,8 @@ fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut Rend
     let (w, h) = (dom.w, dom.h);
     let n = w * h;
     let mut clock = Instant::now();
-    let mut prep: Vec<Prep> = sites
+    let prep: Vec<Prep> = sites
         .iter()
-        .filter(|s| s.presence > 0.0)
         .map(|s| {
             let cog = s.cog();
             let (mut lo, mut hi) = ([0.0f64; 2], [0.0f64; 2]);
@@ -581,13 +523,13 @@ fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut Rend
                 lo = [lo[0].min(r[0]), lo[1].min(r[1])];
                 hi = [hi[0].max(r[0]), hi[1].max(r[1])];
             }
-            let segs = if s.points.len() == 1 {
-                vec![Seg::new(s.points[0], s.points[0])]
+            let at = |q: [f64; 2]| [q[0] - cog[0], q[1] - cog[1]];
+            let rel = if s.points.len() == 1 {
+                vec![Seg::new(at(s.points[0]), at(s.points[0]))]
             } else {
-                s.points.windows(2).map(|q| Seg::new(q[0], q[1])).collect()
+                s.points.windows(2).map(|q| Seg::new(at(q[0]), at(q[1]))).collect()
             };
-            let rel = segs.iter().map(|g| Seg { a: [g.a[0] - cog[0], g.a[1] - cog[1]], u: g.u, inv: g.inv }).collect();
-            Prep { points: s.points.clone(), segs, rel, cog, lo, hi, presence: s.presence, weight: 0.0 }
+            Prep { points: s.points.clone(), rel, cog, lo, hi, presence: s.presence }
         })
         .collect();
     let total_presence: f64 = prep.iter().map(|p| p.presence).sum();
@@ -595,23 +537,6 @@ fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut Rend
         return vec![0.0; n];
     }
     let spacing = ((w * h) as f64 / total_presence).sqrt();
-
-    // Fading sites get a power weight ((1 - presence) R)^2 with R beyond the
-    // largest distance to a fully present site (plus two texels for the
-    // seeds' rasterization): at presence 0 their cells are empty, and they
-    // grow continuously with presence. R is continuous in the sites too.
-    if prep.iter().any(|p| p.presence < 1.0) {
-        let full: Vec<usize> = (0..prep.len()).filter(|&i| prep[i].presence >= 1.0).collect();
-        let r = if full.is_empty() {
-            ((w * w + h * h) as f64).sqrt() + 2.0
-        } else {
-            covering_radius(&dom, &prep, &full) + 2.0
-        };
-        for p in &mut prep {
-            p.weight = ((1.0 - p.presence.min(1.0)) * r).powi(2);
-        }
-        times.fade += lap(&mut clock);
-    }
 
     let (f, lab) = seeds(&dom, &prep, 0..prep.len());
     times.rasterize += lap(&mut clock);
@@ -624,7 +549,7 @@ fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut Rend
         .map(|(a, c)| {
             let (sa, sc) = (&prep[a], &prep[c as usize]);
             let (depth, sigma) = crack_depth(dom.dist(sa.cog, sc.cog), spacing, sp);
-            Edge { c, ln_depth: (depth * sa.presence.min(sc.presence)).ln(), sigma }
+            Edge { c, ln_depth: depth.ln(), sigma }
         })
         .collect();
     times.adjacency += lap(&mut clock);
@@ -772,19 +697,25 @@ mod tests {
     }
 
     #[test]
-    fn presence_zero_sites_leave_no_trace_and_presence_scales_cracks() {
+    fn presence_weighs_sites_in_the_spacing_only() {
         let p = one_scale(40, 40, true);
         let base =
             vec![Site::new(0, vec![[10.0, 10.0]]), Site::new(0, vec![[30.0, 30.0]]), Site::new(0, vec![[10.0, 30.0]])];
         let a = render(&base, &p).unwrap();
+        let max_diff = |b: &Image| a.data().iter().zip(b.data()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        // A site splitting off another (as in a morph): nearly coincident and
+        // of tiny presence, it changes the field by a small amount only.
         let mut with = base.clone();
-        with.push(Site { scale: 0, points: vec![[30.0, 10.0]], presence: 0.0 });
-        assert_eq!(render(&with, &p).unwrap(), a);
-        // A tiny presence changes the field by a small amount only.
-        with[3].presence = 1e-3;
-        let b = render(&with, &p).unwrap();
-        let diff = a.data().iter().zip(b.data()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(diff < 0.05, "max change {diff}");
+        with.push(Site { scale: 0, points: vec![[10.0 + 1e-3, 30.0]], presence: 1e-3 });
+        let d = max_diff(&render(&with, &p).unwrap());
+        assert!(d < 0.01, "max change {d}");
+        // At full presence the same copy deepens every crack (a smaller spacing).
+        with[3].presence = 1.0;
+        let deeper = render(&with, &p).unwrap();
+        assert!(deeper.range().0 < a.range().0 - 0.05, "{:?} vs {:?}", deeper.range(), a.range());
+        // No weight at all: no crack.
+        let none: Vec<Site> = base.iter().map(|s| Site { presence: 0.0, ..s.clone() }).collect();
+        assert!(render(&none, &p).unwrap().data().iter().all(|&v| v == 0.0));
     }
 
     #[test]
