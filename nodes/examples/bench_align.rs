@@ -1,6 +1,6 @@
 //! Benchmark of the alignment (dissertation Tables 5.1 and 5.2, and the
 //! throughput target of issue 5). Run in release:
-//! `cargo run --release -p meso-nodes --example bench_align [threads] [all|tables|throughput]`.
+//! `cargo run --release -p meso-nodes --example bench_align [threads] [all|tables|throughput|grid]`.
 //! Prints the correlation time per pair on the `(2L+1)^3` grid for direct
 //! evaluation and the FFT path, and reflectance functions aligned per second.
 
@@ -51,6 +51,26 @@ fn main() {
     if part == "all" || part == "throughput" {
         throughput(&mut rng, &pool, threads);
     }
+    if part == "grid" {
+        grid_only(&mut rng);
+    }
+}
+
+/// The grid correlation alone at the throughput setting (L = 8, K = 4,
+/// max tilt 90 deg), 1 thread: for profiling and A/B timing of the kernels.
+fn grid_only(rng: &mut Rng) {
+    let p = AlignParams::default();
+    let grid = meso_nodes::align::grid_for(&p);
+    let (a, b) = (random_factors(rng, p.band, p.rank), random_factors(rng, p.band, p.rank));
+    let (pa, mut ws, mut out) = (PreparedFactors::new(&a), GridWorkspace::default(), vec![0.0; grid.len()]);
+    // A fixed count, so `perf stat` cycle counts compare across builds.
+    let reps = 1000;
+    let t = Instant::now();
+    for _ in 0..reps {
+        grid.correlate4(&pa, &PreparedFactors::new(&b), &mut ws, &mut out);
+    }
+    let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
+    println!("grid correlation L = {} K = {}: {ms:.3} ms per function (1 thread, {reps} calls)", p.band, p.rank);
 }
 
 /// Tables 5.1 and 5.2 (single thread).

@@ -145,6 +145,7 @@ pub struct So3Grid {
     runs: Vec<(usize, usize)>,
     per_beta: usize,
     fft: Arc<dyn Fft<f64>>,
+    batch: BatchTables,
 }
 
 impl std::fmt::Debug for So3Grid {
@@ -214,7 +215,8 @@ impl So3Grid {
             }
         }
         let fft = FftPlanner::new().plan_fft_forward(n);
-        Self { l_max, n, betas, dtab, runs, per_beta, fft }
+        let batch = BatchTables::new(l_max, &runs);
+        Self { l_max, n, betas, dtab, runs, per_beta, fft, batch }
     }
 
     pub fn len(&self) -> usize {
@@ -310,34 +312,153 @@ impl So3Grid {
     }
 
     /// The factorized 4D correlation (eq. 5.13) at every grid point.
+    ///
+    /// All `K_a x K_b` pairs go through the batched kernels at once: the
+    /// products `conj(b_{j,lm'}) a_{i,lm}` (independent of `beta`) are formed
+    /// once, each `beta` slice of the spectra is one pass of `d^l_{m'm}(beta)`
+    /// over them, and the 2D DFTs run over all pairs together with the pair
+    /// index innermost. On x86-64 CPUs with AVX2 and FMA the same code is run
+    /// compiled for them (detected at run time); the two builds differ only
+    /// in rounding (fused multiply-adds), about `1e-15` relative. Results do
+    /// not depend on the thread count.
     pub fn correlate4(&self, a: &PreparedFactors, b: &PreparedFactors, ws: &mut GridWorkspace, out: &mut [f64]) {
-        let n = self.n;
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2_fma() {
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+            unsafe { self.correlate4_avx2(a, b, ws, out) };
+            return;
+        }
+        self.correlate4_batched::<false>(a, b, ws, out)
+    }
+
+    /// [`So3Grid::correlate4`] compiled for AVX2 + FMA.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn correlate4_avx2(
+        &self,
+        a: &PreparedFactors,
+        b: &PreparedFactors,
+        ws: &mut GridWorkspace,
+        out: &mut [f64],
+    ) {
+        self.correlate4_batched::<true>(a, b, ws, out)
+    }
+
+    #[inline(always)]
+    fn correlate4_batched<const FMA: bool>(
+        &self,
+        a: &PreparedFactors,
+        b: &PreparedFactors,
+        ws: &mut GridWorkspace,
+        out: &mut [f64],
+    ) {
+        let (n, l_max) = (self.n, self.l_max);
         let nn = n * n;
-        let pairs = a.view.len() * b.view.len();
-        let zero = Complex64::new(0.0, 0.0);
-        ws.buf.resize(pairs * nn, zero);
-        ws.tmp.resize(pairs * nn, zero);
-        ws.sv.resize(nn, zero);
-        ws.sl.resize(nn, zero);
-        for bi in 0..n {
-            let mut p = 0;
-            for i in 0..a.view.len() {
-                for j in 0..b.view.len() {
-                    self.spectrum(bi, &a.view[i], &b.view[j], &mut ws.sv);
-                    self.spectrum(bi, &a.light[i], &b.light[j], &mut ws.sl);
-                    // View spectrum in the real part of the output, light in the imaginary.
-                    for ((o, v), l) in ws.buf[p * nn..(p + 1) * nn].iter_mut().zip(&ws.sv).zip(&ws.sl) {
-                        *o = Complex64::new(v.re - l.im, v.im + l.re);
+        let li = l_max as i64;
+        let t = &self.batch;
+        let (ka, kb) = (a.view.len(), b.view.len());
+        // Pairs padded to whole lanes; the padding stays zero throughout.
+        let pp = (ka * kb).div_ceil(LANES) * LANES;
+        let w4 = 4 * pp;
+        let out = &mut out[..n * nn];
+        if pp == 0 {
+            out.iter_mut().for_each(|x| *x = 0.0);
+            return;
+        }
+        // Product table: per (l, m', m) of the half spectrum, the view products
+        // (re, im) then the light products (re, im), pair `i * kb + j` innermost.
+        // Every call writes the same entries, so the padding stays zero while
+        // the layout is unchanged.
+        if ws.prod_layout != (l_max, ka, kb) {
+            ws.prod.clear();
+            ws.prod.resize(t.half_terms * w4, 0.0);
+            ws.prod_layout = (l_max, ka, kb);
+        }
+        for e in &t.half {
+            let (amp, am) = (e.mp.unsigned_abs() as usize, e.m.unsigned_abs() as usize);
+            let (bs, as_) = ((e.mp + li) as usize, (e.m + li) as usize);
+            for l in e.l0..=l_max {
+                let row = &mut ws.prod[(e.row + l - e.l0) * w4..(e.row + l - e.l0 + 1) * w4];
+                for i in 0..ka {
+                    let av = a.view[i].data[a.view[i].start[as_] + l - am];
+                    let al = a.light[i].data[a.light[i].start[as_] + l - am];
+                    for j in 0..kb {
+                        let bv = b.view[j].data[b.view[j].start[bs] + l - amp];
+                        let bl = b.light[j].data[b.light[j].start[bs] + l - amp];
+                        let p = i * kb + j;
+                        // conj(b) * a
+                        row[p] = bv.re * av.re + bv.im * av.im;
+                        row[pp + p] = bv.re * av.im - bv.im * av.re;
+                        row[2 * pp + p] = bl.re * al.re + bl.im * al.im;
+                        row[3 * pp + p] = bl.re * al.im - bl.im * al.re;
                     }
-                    p += 1;
                 }
             }
-            self.fft2(&mut ws.buf, &mut ws.tmp);
+        }
+        ws.spec.resize(w4, 0.0);
+        for v in [&mut ws.zr, &mut ws.zi, &mut ws.wr, &mut ws.wi] {
+            v.resize(nn * pp, 0.0);
+        }
+        for bi in 0..n {
+            let tab = &self.dtab[bi * self.per_beta..(bi + 1) * self.per_beta];
+            for e in &t.half {
+                let cnt = l_max + 1 - e.l0;
+                let d = &tab[e.dt_off..e.dt_off + cnt];
+                let rows = &ws.prod[e.row * w4..(e.row + cnt) * w4];
+                ws.spec.fill(0.0);
+                for (&dl, row) in d.iter().zip(rows.chunks_exact(w4)) {
+                    axpy::<FMA>(&mut ws.spec, dl, row);
+                }
+                // View spectrum in the real part, light in the imaginary part;
+                // the mirrored entry holds conj(S_view) + i conj(S_light).
+                let (sv, sl) = ws.spec.split_at(2 * pp);
+                let (svr, svi) = sv.split_at(pp);
+                let (slr, sli) = sl.split_at(pp);
+                let (at, mi) = (e.at * pp..(e.at + 1) * pp, e.mirror * pp..(e.mirror + 1) * pp);
+                for ((z, x), y) in ws.zr[at.clone()].iter_mut().zip(svr).zip(sli) {
+                    *z = x - y;
+                }
+                for ((z, x), y) in ws.zi[at].iter_mut().zip(svi).zip(slr) {
+                    *z = x + y;
+                }
+                for ((z, x), y) in ws.zr[mi.clone()].iter_mut().zip(svr).zip(sli) {
+                    *z = x + y;
+                }
+                for ((z, x), y) in ws.zi[mi].iter_mut().zip(slr).zip(svi) {
+                    *z = x - y;
+                }
+            }
+            // Along m (to gamma) per m', then along m' (to alpha): [alpha][gamma][pair].
+            for r in 0..n {
+                let s = r * n * pp..(r + 1) * n * pp;
+                dft_odd::<FMA>(
+                    l_max,
+                    &t.cos,
+                    &t.sin,
+                    pp,
+                    &ws.zr[s.clone()],
+                    &ws.zi[s.clone()],
+                    &mut ws.wr[s.clone()],
+                    &mut ws.wi[s],
+                    &mut ws.dft,
+                );
+            }
+            dft_odd::<FMA>(l_max, &t.cos, &t.sin, n * pp, &ws.wr, &ws.wi, &mut ws.zr, &mut ws.zi, &mut ws.dft);
             let o = &mut out[bi * nn..(bi + 1) * nn];
-            o.iter_mut().for_each(|x| *x = 0.0);
-            for blk in ws.buf.chunks_exact(nn) {
-                for (x, v) in o.iter_mut().zip(blk) {
-                    *x += v.re * v.im;
+            for ja in 0..n {
+                for jg in 0..n {
+                    let at = (ja * n + jg) * pp;
+                    let mut acc = [0.0; LANES];
+                    for c in (0..pp).step_by(LANES) {
+                        let (x, y) = (lanes(&ws.zr, at + c), lanes(&ws.zi, at + c));
+                        for w in 0..LANES {
+                            acc[w] = madd::<FMA>(acc[w], x[w], y[w]);
+                        }
+                    }
+                    o[jg * n + ja] = acc.iter().sum();
                 }
             }
         }
@@ -382,10 +503,15 @@ impl PreparedFactors {
 /// Scratch buffers of [`So3Grid::correlate4`], reused across texels.
 #[derive(Default, Debug)]
 pub struct GridWorkspace {
-    buf: Vec<Complex64>,
-    tmp: Vec<Complex64>,
-    sv: Vec<Complex64>,
-    sl: Vec<Complex64>,
+    prod: Vec<f64>,
+    /// `(L, K_a, K_b)` of the layout in `prod`.
+    prod_layout: (usize, usize, usize),
+    dft: Box<DftScratch>,
+    spec: Vec<f64>,
+    zr: Vec<f64>,
+    zi: Vec<f64>,
+    wr: Vec<f64>,
+    wi: Vec<f64>,
 }
 
 /// Index of the grid maximum. Ties (values within `1e-9` of the range of
@@ -455,6 +581,253 @@ pub fn grid_candidates(grid: &So3Grid, values: &[f64], count: usize) -> Vec<usiz
     out
 }
 
+/// Lanes of the batched kernels: every inner loop runs over a fixed-size
+/// chunk of this many independent values (pairs, or pairs x `gamma`), so it
+/// vectorizes without a remainder; the pair count is padded to a multiple.
+const LANES: usize = 8;
+
+/// Tables of the batched 4D path ([`So3Grid::correlate4`]).
+struct BatchTables {
+    /// The `(m', m)` with `m' > 0` or `m' = 0, m >= 0`: the other half of
+    /// each spectrum follows by `S_{-m',-m} = conj(S_{m'm})`.
+    half: Vec<HalfEntry>,
+    /// Number of `(l, m', m)` terms over `half` (rows of the product table).
+    half_terms: usize,
+    /// `cos(2 pi k n / N)` and `sin(2 pi k n / N)` for `k, n = 1..=L`, row-major over `k`.
+    cos: Vec<f64>,
+    sin: Vec<f64>,
+}
+
+#[derive(Clone, Copy)]
+struct HalfEntry {
+    mp: i64,
+    m: i64,
+    /// Spectrum positions `(m' mod N) * N + (m mod N)` and of `(-m', -m)`.
+    at: usize,
+    mirror: usize,
+    /// Start of this entry's `d^l_{m'm}` run inside one beta's table, its
+    /// first `l`, and its first row in the product table.
+    dt_off: usize,
+    l0: usize,
+    row: usize,
+}
+
+impl BatchTables {
+    fn new(l_max: usize, runs: &[(usize, usize)]) -> Self {
+        let n = 2 * l_max + 1;
+        let li = l_max as i64;
+        let mut half = Vec::new();
+        let mut row = 0;
+        let mut r = 0;
+        for mp in -li..=li {
+            for m in -li..=li {
+                let (dt_off, l0) = runs[r];
+                r += 1;
+                if mp < 0 || (mp == 0 && m < 0) {
+                    continue;
+                }
+                let pos = |a: i64, b: i64| a.rem_euclid(n as i64) as usize * n + b.rem_euclid(n as i64) as usize;
+                half.push(HalfEntry { mp, m, at: pos(mp, m), mirror: pos(-mp, -m), dt_off, l0, row });
+                row += l_max + 1 - l0;
+            }
+        }
+        let (mut cos, mut sin) = (Vec::with_capacity(l_max * l_max), Vec::with_capacity(l_max * l_max));
+        for k in 1..=l_max {
+            for j in 1..=l_max {
+                let t = std::f64::consts::TAU * ((k * j) % n) as f64 / n as f64;
+                cos.push(t.cos());
+                sin.push(t.sin());
+            }
+        }
+        Self { half, half_terms: row, cos, sin }
+    }
+}
+
+/// `acc + x * y`, fused in the kernels built for AVX2 + FMA (`FMA = true`,
+/// which on x86-64 also use AVX2 intrinsics, so they may only run where
+/// [`has_avx2_fma`]); the two builds differ only in rounding.
+#[inline(always)]
+fn madd<const FMA: bool>(acc: f64, x: f64, y: f64) -> f64 {
+    if FMA {
+        x.mul_add(y, acc)
+    } else {
+        acc + x * y
+    }
+}
+
+/// Forward DFT of odd length `n = 2L+1` (`X_k = sum_j x_j e^{-2 pi i k j / n}`)
+/// of `batch` interleaved transforms: element `j` of transform `b` is at
+/// `j * batch + b` (real parts in `xr`, imaginary in `xi`), the output
+/// likewise. Uses `x_j +- x_{n-j}` (the cosine and sine halves), i.e. `L^2`
+/// complex-by-real products per cosine and sine instead of `n^2` complex ones.
+/// `batch` is a multiple of [`LANES`]; the batch index is innermost.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn dft_odd<const FMA: bool>(
+    l: usize,
+    cos: &[f64],
+    sin: &[f64],
+    batch: usize,
+    xr: &[f64],
+    xi: &[f64],
+    yr: &mut [f64],
+    yi: &mut [f64],
+    scratch: &mut DftScratch,
+) {
+    const MAXL: usize = MAX_HALF;
+    assert!(l <= MAXL && batch % LANES == 0);
+    let n = 2 * l + 1;
+    let (xr, xi) = (&xr[..n * batch], &xi[..n * batch]);
+    let (yr, yi) = (&mut yr[..n * batch], &mut yi[..n * batch]);
+    let DftScratch { uv: [ur, ui, vr, vi], sums } = scratch;
+    for c in (0..batch).step_by(CHUNK) {
+        let w = CHUNK.min(batch - c);
+        let (x0r, x0i) = (&xr[c..c + w], &xi[c..c + w]);
+        let (y0r, y0i) = (&mut yr[c..c + w], &mut yi[c..c + w]);
+        y0r.copy_from_slice(x0r);
+        y0i.copy_from_slice(x0i);
+        for j in 1..=l {
+            let (p, q) = (j * batch + c, (n - j) * batch + c);
+            let (pr, pi, qr, qi) = (&xr[p..p + w], &xi[p..p + w], &xr[q..q + w], &xi[q..q + w]);
+            let (ujr, uji, vjr, vji) =
+                (&mut ur[j - 1][..w], &mut ui[j - 1][..w], &mut vr[j - 1][..w], &mut vi[j - 1][..w]);
+            for t in 0..w {
+                ujr[t] = pr[t] + qr[t];
+                uji[t] = pi[t] + qi[t];
+                vjr[t] = pr[t] - qr[t];
+                vji[t] = pi[t] - qi[t];
+                y0r[t] += ujr[t];
+                y0i[t] += uji[t];
+            }
+        }
+        let (x0r, x0i) = (&xr[c..c + w], &xi[c..c + w]);
+        for k in 1..=l {
+            let (ck, sk) = (&cos[(k - 1) * l..k * l], &sin[(k - 1) * l..k * l]);
+            let (p, q) = (k * batch + c, (n - k) * batch + c);
+            // p < q: bins k and n - k are disjoint runs.
+            let (lo, hi) = yr.split_at_mut(q);
+            let (ypr, yqr) = (&mut lo[p..p + w], &mut hi[..w]);
+            let (lo, hi) = yi.split_at_mut(q);
+            let (ypi, yqi) = (&mut lo[p..p + w], &mut hi[..w]);
+            #[cfg(target_arch = "x86_64")]
+            if FMA {
+                // SAFETY: the FMA kernels only run where AVX2 and FMA are present.
+                unsafe { bins_avx2(l, ck, sk, [&*ur, &*ui, &*vr, &*vi], [x0r, x0i], [ypr, ypi, yqr, yqi]) };
+                continue;
+            }
+            let [ar, ai, br, bi] = sums.each_mut().map(|a| &mut a[..w]);
+            for a in [&mut *ar, &mut *ai, &mut *br, &mut *bi] {
+                a.fill(0.0);
+            }
+            for j in 0..l {
+                axpy::<FMA>(ar, ck[j], &ur[j][..w]);
+                axpy::<FMA>(ai, ck[j], &ui[j][..w]);
+                axpy::<FMA>(br, sk[j], &vr[j][..w]);
+                axpy::<FMA>(bi, sk[j], &vi[j][..w]);
+            }
+            // X_k = A - iB, X_{n-k} = A + iB.
+            for ((((yp, yq), x0), a), b) in ypr.iter_mut().zip(yqr.iter_mut()).zip(x0r).zip(&*ar).zip(&*bi) {
+                *yp = x0 + a + b;
+                *yq = x0 + a - b;
+            }
+            for ((((yp, yq), x0), a), b) in ypi.iter_mut().zip(yqi.iter_mut()).zip(x0i).zip(&*ai).zip(&*br) {
+                *yp = x0 + a - b;
+                *yq = x0 + a + b;
+            }
+        }
+    }
+}
+/// Bins `k` and `n - k` of [`dft_odd`] for one chunk: the cosine and sine
+/// sums `A = x_0 + sum_j cos_j u_j`, `B = sum_j sin_j v_j` (`u` = `[ur, ui, vr, vi]`)
+/// 8 lanes at a time with the accumulators in registers (the loop
+/// vectorizer keeps them in memory), then `X_k = A - iB`, `X_{n-k} = A + iB`
+/// into `y = [re_k, im_k, re_{n-k}, im_{n-k}]`. Each lane sums in the order
+/// of the portable loop, with fused multiply-adds.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn bins_avx2(
+    l: usize,
+    cos: &[f64],
+    sin: &[f64],
+    u: [&[[f64; CHUNK]; MAX_HALF]; 4],
+    x0: [&[f64]; 2],
+    mut y: [&mut [f64]; 4],
+) {
+    use std::arch::x86_64::*;
+    let w = x0[0].len();
+    assert!(w % LANES == 0 && w <= CHUNK && l <= MAX_HALF && cos.len() >= l && sin.len() >= l);
+    assert!(x0[1].len() == w && y.iter().all(|o| o.len() == w));
+    for t in (0..w).step_by(LANES) {
+        let mut acc = [_mm256_setzero_pd(); 8];
+        for j in 0..l {
+            let (c, s) = (_mm256_set1_pd(cos[j]), _mm256_set1_pd(sin[j]));
+            for (q, coef) in [c, c, s, s].into_iter().enumerate() {
+                // SAFETY: t + 8 <= w <= CHUNK, inside row j of u[q].
+                let p = u[q][j].as_ptr().add(t);
+                acc[2 * q] = _mm256_fmadd_pd(coef, _mm256_loadu_pd(p), acc[2 * q]);
+                acc[2 * q + 1] = _mm256_fmadd_pd(coef, _mm256_loadu_pd(p.add(4)), acc[2 * q + 1]);
+            }
+        }
+        for h in 0..2 {
+            // SAFETY: t + 4 h + 4 <= w, the length of x0[.] and y[.].
+            let o = t + 4 * h;
+            let (ar, ai, br, bi) = (acc[h], acc[2 + h], acc[4 + h], acc[6 + h]);
+            let xr = _mm256_add_pd(_mm256_loadu_pd(x0[0].as_ptr().add(o)), ar);
+            let xi = _mm256_add_pd(_mm256_loadu_pd(x0[1].as_ptr().add(o)), ai);
+            _mm256_storeu_pd(y[0].as_mut_ptr().add(o), _mm256_add_pd(xr, bi));
+            _mm256_storeu_pd(y[1].as_mut_ptr().add(o), _mm256_sub_pd(xi, br));
+            _mm256_storeu_pd(y[2].as_mut_ptr().add(o), _mm256_sub_pd(xr, bi));
+            _mm256_storeu_pd(y[3].as_mut_ptr().add(o), _mm256_add_pd(xi, br));
+        }
+    }
+}
+
+/// Scratch of [`dft_odd`] (kept in [`GridWorkspace`]: zeroing it per call
+/// would cost more than the transform): per chunk of the batch, `x_j +- x_{n-j}`
+/// (re and im) and the four cosine / sine sums of one `k`.
+#[derive(Debug)]
+struct DftScratch {
+    uv: [[[f64; CHUNK]; MAX_HALF]; 4],
+    sums: [[f64; CHUNK]; 4],
+}
+
+impl Default for DftScratch {
+    fn default() -> Self {
+        Self { uv: [[[0.0; CHUNK]; MAX_HALF]; 4], sums: [[0.0; CHUNK]; 4] }
+    }
+}
+
+/// Batch values per pass of [`dft_odd`]: long enough for the loop
+/// vectorizer, short enough that the pass stays in L1.
+const CHUNK: usize = 32;
+
+/// Largest `L` of [`dft_odd`] (the band limit of [`super::AlignParams`]).
+const MAX_HALF: usize = 16;
+
+/// `acc += c * x`, elementwise.
+#[inline(always)]
+fn axpy<const FMA: bool>(acc: &mut [f64], c: f64, x: &[f64]) {
+    for (a, &u) in acc.iter_mut().zip(x) {
+        *a = madd::<FMA>(*a, c, u);
+    }
+}
+
+/// The `LANES` values of `x` from `at`.
+#[inline(always)]
+fn lanes(x: &[f64], at: usize) -> &[f64; LANES] {
+    x[at..at + LANES].try_into().expect("LANES values")
+}
+
+/// Whether the AVX2/FMA build of the batched kernels can run here.
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+}
+
 struct OrdF64(f64);
 impl PartialEq for OrdF64 {
     fn eq(&self, other: &Self) -> bool {
@@ -510,6 +883,86 @@ mod tests {
         let scale = slow.iter().map(|x| x.abs()).fold(0.0, f64::max);
         let e = fast.iter().zip(&slow).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
         assert!(e < 1e-10 * scale, "{e} (scale {scale})");
+    }
+
+    #[test]
+    fn batched_dft_equals_rustfft() {
+        for l in [1usize, 4, 8] {
+            let n = 2 * l + 1;
+            let grid = So3Grid::new(l, 1.0);
+            let batch = 2 * LANES;
+            let mut rng = Rng::new(30 + l as u64);
+            let x: Vec<Complex64> = (0..n * batch).map(|_| Complex64::new(rng.normal(), rng.normal())).collect();
+            let xr: Vec<f64> = x.iter().map(|c| c.re).collect();
+            let xi: Vec<f64> = x.iter().map(|c| c.im).collect();
+            let (mut yr, mut yi) = (vec![0.0; n * batch], vec![0.0; n * batch]);
+            let t = &grid.batch;
+            let mut check = |yr: &[f64], yi: &[f64]| {
+                for b in 0..batch {
+                    let mut col: Vec<Complex64> = (0..n).map(|j| x[j * batch + b]).collect();
+                    grid.fft.process(&mut col);
+                    for (j, c) in col.iter().enumerate() {
+                        let e = (Complex64::new(yr[j * batch + b], yi[j * batch + b]) - c).norm();
+                        assert!(e < 1e-13 * n as f64, "L {l} transform {b} bin {j}: {e}");
+                    }
+                }
+            };
+            let mut sc = DftScratch::default();
+            dft_odd::<false>(l, &t.cos, &t.sin, batch, &xr, &xi, &mut yr, &mut yi, &mut sc);
+            check(&yr, &yi);
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2_fma() {
+                dft_odd::<true>(l, &t.cos, &t.sin, batch, &xr, &xi, &mut yr, &mut yi, &mut sc);
+                check(&yr, &yi);
+            }
+        }
+    }
+
+    #[test]
+    fn avx2_and_portable_kernels_agree() {
+        let l = 5;
+        let grid = So3Grid::new(l, std::f64::consts::FRAC_PI_2);
+        let mut rng = Rng::new(31);
+        let (fa, fb) = (random_factors(&mut rng, l, 4), random_factors(&mut rng, l, 3));
+        let (pa, pb) = (PreparedFactors::new(&fa), PreparedFactors::new(&fb));
+        let mut plain = vec![0.0; grid.len()];
+        let mut ws = GridWorkspace::default();
+        grid.correlate4_batched::<false>(&pa, &pb, &mut ws, &mut plain);
+        let mut auto = vec![0.0; grid.len()];
+        grid.correlate4(&pa, &pb, &mut ws, &mut auto);
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2_fma() {
+            let mut simd = vec![0.0; grid.len()];
+            // SAFETY: checked just above.
+            unsafe { grid.correlate4_avx2(&pa, &pb, &mut ws, &mut simd) };
+            let scale = plain.iter().map(|x| x.abs()).fold(0.0, f64::max);
+            let e = plain.iter().zip(&simd).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            assert!(e < 1e-12 * scale, "{e} (scale {scale})");
+            // The dispatched entry point takes the AVX2 build here.
+            assert_eq!(auto, simd);
+            return;
+        }
+        assert_eq!(auto, plain);
+    }
+
+    #[test]
+    fn batched_correlation_of_single_and_empty_factors() {
+        // One pair (padded to a whole lane) against direct evaluation; no pairs give zeros.
+        let l = 2;
+        let grid = So3Grid::new(l, 2.0);
+        let mut rng = Rng::new(32);
+        let (fa, fb) = (random_factors(&mut rng, l, 1), random_factors(&mut rng, l, 1));
+        let (mut fast, mut slow) = (vec![0.0; grid.len()], vec![0.0; grid.len()]);
+        let mut ws = GridWorkspace::default();
+        grid.correlate4(&PreparedFactors::new(&fa), &PreparedFactors::new(&fb), &mut ws, &mut fast);
+        grid.correlate4_direct(&fa, &fb, &mut slow);
+        let scale = slow.iter().map(|x| x.abs()).fold(0.0, f64::max);
+        let e = fast.iter().zip(&slow).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(e < 1e-11 * scale, "{e} (scale {scale})");
+        let empty = PreparedFactors::new(&ShFactors::zeros(l, 0));
+        fast.iter_mut().for_each(|x| *x = 1.0);
+        grid.correlate4(&empty, &PreparedFactors::new(&fb), &mut ws, &mut fast);
+        assert!(fast.iter().all(|&x| x == 0.0));
     }
 
     #[test]
