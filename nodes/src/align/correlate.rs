@@ -755,7 +755,7 @@ unsafe fn bins_avx2(
     sin: &[f64],
     u: [&[[f64; CHUNK]; MAX_HALF]; 4],
     x0: [&[f64]; 2],
-    mut y: [&mut [f64]; 4],
+    y: [&mut [f64]; 4],
 ) {
     use std::arch::x86_64::*;
     let w = x0[0].len();
@@ -897,7 +897,7 @@ mod tests {
             let xi: Vec<f64> = x.iter().map(|c| c.im).collect();
             let (mut yr, mut yi) = (vec![0.0; n * batch], vec![0.0; n * batch]);
             let t = &grid.batch;
-            let mut check = |yr: &[f64], yi: &[f64]| {
+            let check = |yr: &[f64], yi: &[f64]| {
                 for b in 0..batch {
                     let mut col: Vec<Complex64> = (0..n).map(|j| x[j * batch + b]).collect();
                     grid.fft.process(&mut col);
