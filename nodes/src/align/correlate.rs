@@ -675,7 +675,7 @@ fn dft_odd<const FMA: bool>(
     scratch: &mut DftScratch,
 ) {
     const MAXL: usize = MAX_HALF;
-    assert!(l <= MAXL && batch % LANES == 0);
+    assert!(l <= MAXL && batch.is_multiple_of(LANES));
     let n = 2 * l + 1;
     let (xr, xi) = (&xr[..n * batch], &xi[..n * batch]);
     let (yr, yi) = (&mut yr[..n * batch], &mut yi[..n * batch]);
@@ -759,7 +759,7 @@ unsafe fn bins_avx2(
 ) {
     use std::arch::x86_64::*;
     let w = x0[0].len();
-    assert!(w % LANES == 0 && w <= CHUNK && l <= MAX_HALF && cos.len() >= l && sin.len() >= l);
+    assert!(w.is_multiple_of(LANES) && w <= CHUNK && l <= MAX_HALF && cos.len() >= l && sin.len() >= l);
     assert!(x0[1].len() == w && y.iter().all(|o| o.len() == w));
     for t in (0..w).step_by(LANES) {
         let mut acc = [_mm256_setzero_pd(); 8];
