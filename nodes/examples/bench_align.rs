@@ -6,7 +6,7 @@
 
 use meso_nodes::align::correlate::{GridWorkspace, PreparedFactors, ShFactors, So3Grid};
 use meso_nodes::align::factor::TexelProjector;
-use meso_nodes::align::{align_to_reference, AlignParams, PreparedReference};
+use meso_nodes::align::{align_measured, align_to_reference, measure, AlignParams, PreparedReference, Windowed};
 use meso_nodes::rng::Rng;
 use meso_nodes::sh::wigner::{euler_zyz, mat_vec, real_wigner, transpose};
 use meso_nodes::sh::{eval_basis, sh_len, Projector, Quadrature};
@@ -54,6 +54,79 @@ fn main() {
     if part == "grid" {
         grid_only(&mut rng);
     }
+    if part == "all" || part == "measured" {
+        measured(&mut rng, &pool, threads);
+    }
+}
+
+/// Anisotropic lobe (exponents 6 along x, 48 along y) plus diffuse, times
+/// the light cosine, in local coordinates; zero below the horizon.
+fn lobe(wi: [f64; 3], wo: [f64; 3]) -> f64 {
+    if wi[2] <= 0.0 || wo[2] <= 0.0 {
+        return 0.0;
+    }
+    let h = [wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]];
+    let hn = (h[0] * h[0] + h[1] * h[1] + h[2] * h[2]).sqrt();
+    let h = [h[0] / hn, h[1] / hn, h[2] / hn];
+    let e = (6.0 * h[0] * h[0] + 48.0 * h[1] * h[1]) / (1.0 - h[2] * h[2]).max(1e-12);
+    (0.05 + 0.6 * h[2].powf(e) / wi[2].max(wo[2])) * wi[2]
+}
+
+/// The whole node on measured texels: a BTF of one lobe in random frames
+/// (tilt <= 25 deg) on a 91-direction ring sampling; preprocessing, one pass
+/// of Algorithm 1 (grid + refinement + sample-domain polishing) and the full
+/// default alignment (up to 4 passes, reference updates, centring).
+fn measured(rng: &mut Rng, pool: &rayon::ThreadPool, threads: usize) {
+    let side = 48;
+    let s = Sampling::rings(5, 75.0);
+    let mut btf = meso_nodes::Btf::zeros(side, side, 1, s.clone(), s.clone(), 1 << 30).unwrap();
+    for j in 0..side * side {
+        let r = euler_zyz(rng.f64() * std::f64::consts::TAU, rng.f64() * 25f64.to_radians(), rng.f64() * 6.0);
+        let rt = transpose(&r);
+        let f = btf.reflectance_mut(0, j);
+        for v in 0..s.len() {
+            let wo = mat_vec(&rt, s.vector(v));
+            for l in 0..s.len() {
+                f[v * s.len() + l] = lobe(mat_vec(&rt, s.vector(l)), wo) as f32;
+            }
+        }
+    }
+    let n = side * side;
+    let p = AlignParams::default();
+    println!("\nMeasured texels ({n}, {} x {} directions), L = 8, K = 4, {threads} threads", s.len(), s.len());
+    pool.install(|| {
+        let t = Instant::now();
+        let m = measure(&btf, &p).unwrap();
+        let prep_s = t.elapsed().as_secs_f64();
+        println!(
+            "  preprocessing (factorization + SH projection): {prep_s:.3} s = {:.0} per second",
+            n as f64 / prep_s
+        );
+        let grid = meso_nodes::align::grid_for(&p);
+        let members: Vec<usize> = (0..n).collect();
+        let w = Windowed { samples: &m.samples, window: &m.window, projector: &m.projector };
+        let reference = PreparedReference::new(&m.funcs[0]).with_polish(p.polish_iterations, p.polish_cap_deg);
+        for (label, q) in [
+            ("grid + refinement + polishing", p.clone()),
+            ("grid + refinement", AlignParams { polish_iterations: 0, ..p.clone() }),
+        ] {
+            let reference = PreparedReference::new(&m.funcs[0]).with_polish(q.polish_iterations, q.polish_cap_deg);
+            let t = Instant::now();
+            std::hint::black_box(align_to_reference(&grid, &m.funcs, Some(w), &members, &reference, &q));
+            let s1 = t.elapsed().as_secs_f64();
+            println!("  one pass, {label}: {s1:.3} s = {:.0} per second", n as f64 / s1);
+        }
+        drop(reference);
+        let t = Instant::now();
+        let a = align_measured(&m, &p).unwrap();
+        let s2 = t.elapsed().as_secs_f64();
+        println!(
+            "  full alignment ({} passes): {s2:.3} s = {:.0} texels per second ({:.0} alignments per second)",
+            a.history[0].len(),
+            n as f64 / s2,
+            (n * a.history[0].len()) as f64 / s2
+        );
+    });
 }
 
 /// The grid correlation alone at the throughput setting (L = 8, K = 4,
@@ -141,7 +214,7 @@ fn tables(rng: &mut Rng, dome: &Sampling) {
 
 /// Functions aligned per second (grid search + refinement) and the preprocessing cost.
 fn throughput(rng: &mut Rng, pool: &rayon::ThreadPool, threads: usize) {
-    println!("\nThroughput at L = 8, K = 4 on {threads} threads (max tilt 90 deg, 8 LM iterations)");
+    println!("\nThroughput at L = 8, K = 4 on {threads} threads (max tilt 90 deg, default LM iterations)");
     let p = AlignParams::default();
     let grid = meso_nodes::align::grid_for(&p);
     let reference = random_factors(rng, p.band, p.rank);

@@ -38,7 +38,8 @@ pub struct Align;
 
 impl Node for Align {
     const KIND: &'static str = "Align";
-    const VERSION: u32 = 1;
+    // 2: sample-domain polishing pass, 3 LM iterations by default (frames change).
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Per-texel local frames by spherical correlation, and the BTF reparameterized into them";
     const INPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "a dense BTF")];
     const OUTPUTS: &'static [Port] = &[

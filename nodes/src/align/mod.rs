@@ -59,7 +59,9 @@ pub struct AlignParams {
     /// Stop when the total correlation grows by less than this fraction
     /// (0..1). Default: 1e-3.
     pub tolerance: f64,
-    /// Levenberg-Marquardt iterations after the grid search (0 = grid only). Default: 8.
+    /// Levenberg-Marquardt iterations after the grid search (0 = grid only,
+    /// or straight to the polishing). Default: 3 (it converges in 3 on the
+    /// truth tests; the polishing then works on the samples).
     pub refine_iterations: usize,
     /// Number of separate grid maxima refined; the best refined one wins
     /// (1..=8). Default: 1 (more did not help on the synthetic tests: there the wrong
@@ -99,7 +101,7 @@ impl Default for AlignParams {
             rank: 4,
             iterations: 4,
             tolerance: 1e-3,
-            refine_iterations: 8,
+            refine_iterations: 3,
             candidates: 1,
             max_tilt_deg: 90.0,
             clusters: 1,
@@ -297,7 +299,7 @@ pub fn align_one(
     }
     ws.values.resize(grid.len(), 0.0);
     grid.correlate4(&reference.grid_side, &PreparedFactors::new(b), &mut ws.grid, &mut ws.values);
-    if refine_iterations == 0 {
+    if refine_iterations == 0 && (reference.polish.is_none() || b_samples.is_none()) {
         let idx = argmax_grid(grid, &ws.values);
         return (grid.rotation(idx), ws.values[idx]);
     }
@@ -536,8 +538,7 @@ fn align_cluster(
         let prep = match &ref_samples {
             Some(s) => PreparedReference::with_samples(&reference, s.clone()),
             None => PreparedReference::new(&reference),
-        }
-        .with_polish(p.polish_iterations, p.polish_cap_deg);
+        };
         let res = align_to_reference(grid, funcs, windowed, members, &prep, p);
         for (&x, &(r, c)) in members.iter().zip(&res) {
             rotations[x] = r;
@@ -563,7 +564,54 @@ fn align_cluster(
             None => reference = mean_aligned(funcs, members, rotations, p.rank),
         }
     }
+    if let Some(w) = windowed.filter(|_| p.polish_iterations > 0) {
+        polish_pass(&reference, funcs, w, members, p, rotations, correlations);
+    }
     (reference, history)
+}
+
+/// The final pass of [`polish`]: every member's frame refined on its
+/// samples against the final reference (once, after Algorithm 1 has
+/// converged on the SH correlation, which is what the grid needs).
+fn polish_pass(
+    reference: &ShFactors,
+    funcs: &[ShFactors],
+    w: Windowed<'_>,
+    members: &[usize],
+    p: &AlignParams,
+    rotations: &mut [Mat3],
+    correlations: &mut [f64],
+) {
+    let rr = RefineReference::new(reference);
+    let cap = p.polish_cap_deg.to_radians().cos();
+    let current: &[Mat3] = rotations;
+    let res: Vec<Option<(Mat3, f64)>> = members
+        .par_chunks(16)
+        .map_init(polish::PolishWorkspace::default, |ws, chunk| {
+            chunk
+                .iter()
+                .map(|&x| {
+                    let out = polish::polish_rotation(
+                        &rr,
+                        &w.samples[x],
+                        w.window,
+                        &current[x],
+                        cap,
+                        p.polish_iterations,
+                        ws,
+                    );
+                    (out.ncc > 0.0).then(|| (out.rotation, rr.evaluate(&funcs[x], &out.rotation).0))
+                })
+                .collect::<Vec<_>>()
+        })
+        .flatten()
+        .collect();
+    for (&x, r) in members.iter().zip(res) {
+        if let Some((rot, c)) = r {
+            rotations[x] = rot;
+            correlations[x] = c;
+        }
+    }
 }
 
 /// Removes a cluster's global rotation (the gauge freedom `R_x -> R_x G^T`,

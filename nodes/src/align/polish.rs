@@ -25,6 +25,8 @@ use super::refine::RefineReference;
 use super::window::{SampleWindow, SampledFactors};
 use crate::sh::sh_len;
 use crate::sh::wigner::{exp_so3, mat_mul, real_wigner, Mat3};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 
 /// Outcome of [`polish_rotation`].
 #[derive(Clone, Copy, Debug)]
@@ -45,6 +47,7 @@ pub struct PolishWorkspace {
     light: Vec<f64>,
     gv: Vec<f64>,
     gl: Vec<f64>,
+    scaled: Vec<f64>,
 }
 
 /// Smooth step from 0 (at `z <= c0 - h`) to 1 (at `z >= c0 + h`).
@@ -83,30 +86,27 @@ fn side_values(y: &[f64], n: usize, rotated: &[f64], vectors: usize, out: &mut V
     let s = y.len() / n;
     out.clear();
     out.resize(vectors * s, 0.0);
-    for (si, row) in y.chunks_exact(n).enumerate() {
-        for t in 0..vectors {
-            let c = &rotated[t * n..(t + 1) * n];
-            out[t * s + si] = row.iter().zip(c).map(|(a, b)| a * b).sum();
-        }
-    }
+    let dst = MatMut::from_row_major_slice_mut(&mut out[..], vectors, s);
+    let (c, yv) = (MatRef::from_row_major_slice(rotated, vectors, n), MatRef::from_row_major_slice(y, s, n));
+    matmul(dst, Accum::Replace, c, yv.transpose(), 1.0, Par::Seq);
 }
 
-/// Weighted Gram matrix of `count` vectors of length `s` (row-major `count x count`).
-fn gram(vectors: &[f64], count: usize, s: usize, w: &[f64], out: &mut Vec<f64>) {
+/// Weighted Gram matrix of `count` vectors of length `s` (row-major
+/// `count x count`); `scratch` receives the vectors scaled by `sqrt(w)`.
+fn gram(vectors: &[f64], count: usize, s: usize, w: &[f64], scratch: &mut Vec<f64>, out: &mut Vec<f64>) {
+    scratch.clear();
+    scratch.extend(vectors[..count * s].chunks_exact(s).flat_map(|v| v.iter().zip(w).map(|(x, ww)| x * ww.sqrt())));
     out.clear();
     out.resize(count * count, 0.0);
-    for i in 0..count {
-        let a = &vectors[i * s..(i + 1) * s];
-        for j in i..count {
-            let b = &vectors[j * s..(j + 1) * s];
-            let mut acc = 0.0;
-            for ((x, y), ww) in a.iter().zip(b).zip(w) {
-                acc += x * y * ww;
-            }
-            out[i * count + j] = acc;
-            out[j * count + i] = acc;
-        }
-    }
+    let a = MatRef::from_row_major_slice(&scratch[..], count, s);
+    matmul(
+        MatMut::from_row_major_slice_mut(&mut out[..], count, count),
+        Accum::Replace,
+        a,
+        a.transpose(),
+        1.0,
+        Par::Seq,
+    );
 }
 
 /// Copies the `k` texel components of one side after the reference block.
@@ -141,7 +141,7 @@ fn evaluate(
     };
     let (wv, wl) = (weights(&win.views), weights(&win.lights));
     let count = vectors + kb;
-    let PolishWorkspace { coeffs, rotated, view, light, gv, gl } = ws;
+    let PolishWorkspace { coeffs, rotated, view, light, gv, gl, scaled } = ws;
     for (side, (y, s, texel, values, g, w)) in [
         (0, (win.basis_views(), nv, &b.view, view, &mut *gv, &wv)),
         (1, (win.basis_lights(), nl, &b.light, light, &mut *gl, &wl)),
@@ -159,7 +159,7 @@ fn evaluate(
         }
         side_values(y, n, rotated, vectors, values);
         append_texel(values, &texel[..kb * s]);
-        gram(values, count, s, w, g);
+        gram(values, count, s, w, scaled, g);
     }
     let (gv, gl) = (&*gv, &*gl);
     let at = |g: &[f64], i: usize, j: usize| g[i * count + j];
@@ -280,7 +280,8 @@ pub fn polish_rotation(
             f = fc;
             cur = next;
             lambda = (lambda / 4.0).max(1e-9);
-            if norm < 1e-6 {
+            // 1e-4 rad is 0.006 degrees, far below what the samples resolve.
+            if norm < 1e-4 {
                 break;
             }
         } else {

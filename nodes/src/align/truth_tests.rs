@@ -312,6 +312,9 @@ fn diag_params() -> AlignParams {
     if let Some(b) = env("DIAG_POLISH") {
         p.polish_iterations = b as usize;
     }
+    if let Some(b) = env("DIAG_REFINE") {
+        p.refine_iterations = b as usize;
+    }
     if let Some(b) = env("DIAG_CAP") {
         p.polish_cap_deg = b;
     }

@@ -254,13 +254,18 @@ fn log_factorials(n: usize) -> Vec<f64> {
 /// term); cancellation makes it lose digits at high `j`, so it seeds the
 /// recurrence and checks it in tests, nothing else.
 pub fn small_d_explicit(j: usize, mp: i64, m: i64, beta: f64) -> f64 {
+    small_d_sum(&log_factorials(2 * j + 1), j, mp, m, (beta * 0.5).cos(), (beta * 0.5).sin())
+}
+
+/// The sum of [`small_d_explicit`] with the log-factorial table (at least
+/// `2 j + 2` entries) and `cos(beta/2)`, `sin(beta/2)` given, so callers
+/// that need many values (the seeds of [`small_d`]) build them once.
+fn small_d_sum(lf: &[f64], j: usize, mp: i64, m: i64, c: f64, s: f64) -> f64 {
     let ji = j as i64;
     if mp.abs() > ji || m.abs() > ji {
         return 0.0;
     }
-    let lf = log_factorials(2 * j + 1);
     let f = |k: i64| lf[k as usize];
-    let (c, s) = ((beta * 0.5).cos(), (beta * 0.5).sin());
     let pre = 0.5 * (f(ji + mp) + f(ji - mp) + f(ji + m) + f(ji - m));
     let lo = 0.max(m - mp);
     let hi = (ji + m).min(ji - mp);
@@ -273,6 +278,42 @@ pub fn small_d_explicit(j: usize, mp: i64, m: i64, beta: f64) -> f64 {
     sum
 }
 
+/// Largest band whose recurrence seeds are tabulated ([`seed`]).
+const SEED_BAND: i64 = 32;
+
+/// `d^{l0}_{m'm}(beta)` at `l0 = max(|m'|, |m|)`, where Wigner's sum has a
+/// single term `c_{m'm} cos(beta/2)^p sin(beta/2)^q`. The coefficients do
+/// not depend on `beta` and are tabulated once (the exponentials of their
+/// log-factorial form dominated the cost of every rotation).
+fn seed(mp: i64, m: i64, c: f64, s: f64) -> f64 {
+    static TABLE: std::sync::OnceLock<Vec<(f64, i32, i32)>> = std::sync::OnceLock::new();
+    let l0 = mp.abs().max(m.abs());
+    if l0 > SEED_BAND {
+        return small_d_sum(&log_factorials(2 * l0 as usize + 1), l0 as usize, mp, m, c, s);
+    }
+    let table = TABLE.get_or_init(|| {
+        let lf = log_factorials(4 * SEED_BAND as usize + 2);
+        let f = |k: i64| lf[k as usize];
+        let side = 2 * SEED_BAND + 1;
+        let mut t = Vec::with_capacity((side * side) as usize);
+        for mp in -SEED_BAND..=SEED_BAND {
+            for m in -SEED_BAND..=SEED_BAND {
+                let j = mp.abs().max(m.abs());
+                // The single k of the sum: lo = hi.
+                let k = 0.max(m - mp);
+                let pre = 0.5 * (f(j + mp) + f(j - mp) + f(j + m) + f(j - m));
+                let mag = (pre - f(j + m - k) - f(k) - f(mp - m + k) - f(j - mp - k)).exp();
+                let sign = if (mp - m + k).rem_euclid(2) == 0 { 1.0 } else { -1.0 };
+                t.push((sign * mag, (2 * j + m - mp - 2 * k) as i32, (mp - m + 2 * k) as i32));
+            }
+        }
+        t
+    });
+    let side = 2 * SEED_BAND + 1;
+    let (coef, p, q) = table[((mp + SEED_BAND) * side + m + SEED_BAND) as usize];
+    coef * c.powi(p) * s.powi(q)
+}
+
 /// All small-d matrices `d^l(beta)` for `l <= l_max` (complex basis, rows `m'`),
 /// by the three-term recurrence in `l` (Kostelec & Rockmore), stable to
 /// high bands: each `(m', m)` sequence starts from its one-term closed form.
@@ -280,11 +321,12 @@ pub fn small_d(l_max: usize, beta: f64) -> ShBlocks {
     let mut d = ShBlocks::zeros(l_max);
     let cb = beta.cos();
     let lmax = l_max as i64;
+    let (ch, sh) = ((beta * 0.5).cos(), (beta * 0.5).sin());
     for mp in -lmax..=lmax {
         for m in -lmax..=lmax {
             let l0 = mp.unsigned_abs().max(m.unsigned_abs()) as usize;
             let mut prev = 0.0;
-            let mut cur = small_d_explicit(l0, mp, m, beta);
+            let mut cur = seed(mp, m, ch, sh);
             set(&mut d, l0, mp, m, cur);
             for l in l0..l_max {
                 let lf = l as f64;
