@@ -253,6 +253,7 @@ fn dir_bytes(dir: &Path) -> u64 {
 #[test]
 fn runs_killed_at_random_points_leave_no_half_written_output_and_a_usable_cache() {
     const ROUNDS: usize = 30;
+    const MIN_MID_RUN: usize = 10;
     let d = Dir::new();
     d.png("big.png", 300, 200, 3);
     d.write("several.ron", SEVERAL);
@@ -268,7 +269,13 @@ fn runs_killed_at_random_points_leave_no_half_written_output_and_a_usable_cache(
 
     let mut delays = Delays(0x2545f4914f6cdd1d);
     let (mut kills, mut mid_run, mut partial) = (0, 0, 0);
-    for round in 0..ROUNDS {
+    // Kill points are spread over `scale` times a cold run. A kill that finds
+    // the process already gone shrinks the scale, so kills keep hitting running
+    // processes even when runs get faster than the measured cold run (a
+    // partial cache, a machine that was loaded while it was measured).
+    let mut scale = 0.9;
+    let mut round = 0;
+    while round < ROUNDS || (mid_run < MIN_MID_RUN && round < 3 * ROUNDS) {
         // Rounds start from an empty cache without outputs, an empty cache
         // beside complete outputs (which the run overwrites), or half a cache.
         match round % 3 {
@@ -287,8 +294,7 @@ fn runs_killed_at_random_points_leave_no_half_written_output_and_a_usable_cache(
         }
         // One or two kills; a second one finds the cache the first left.
         for _ in 0..1 + delays.next() % 2 {
-            // up to 0.9 of a cold run: runs on a partial cache are shorter
-            let at = cold_time.mul_f64(0.9 * (delays.next() % 1000) as f64 / 1000.0);
+            let at = cold_time.mul_f64(scale * (delays.next() % 1000) as f64 / 1000.0);
             let mut child = meso()
                 .current_dir(d.root())
                 .args(["run", "several.ron", "--quiet", "--out", "k"])
@@ -300,6 +306,9 @@ fn runs_killed_at_random_points_leave_no_half_written_output_and_a_usable_cache(
             kills += 1;
             if child.try_wait().unwrap().is_none() {
                 mid_run += 1;
+                scale = (scale * 1.05).min(0.9);
+            } else {
+                scale = (scale * 0.7).max(0.02);
             }
             let _ = child.kill(); // SIGKILL on Unix
             let _ = child.wait();
@@ -317,16 +326,18 @@ fn runs_killed_at_random_points_leave_no_half_written_output_and_a_usable_cache(
         let v = json(&after);
         assert!(statuses(&v).iter().all(|(_, s)| s == "ran" || s == "cached"), "round {round}: {v}");
         assert!(finals(&d.path("k")) == want, "round {round}: the run after a kill wrote other outputs");
+        round += 1;
     }
     // The cache the last round left serves everything, with the same outputs.
     let last = d.run(&["run", "several.ron", "--json", "--out", "k"]);
     let v = json(&last);
     assert!(statuses(&v).iter().all(|(_, s)| s == "cached"), "{v}");
     assert!(finals(&d.path("k")) == want);
-    // The kills must have hit running processes; with delays spread over a
-    // cold run's duration most do (fewer when the machine speeds up meanwhile).
-    eprintln!("{kills} kills, {mid_run} mid-run, {partial} left some outputs; cold run {cold_time:?}");
-    assert!(4 * mid_run >= kills, "only {mid_run} of {kills} kills hit a running process");
+    // The kills must have hit running processes.
+    eprintln!(
+        "{kills} kills in {round} rounds, {mid_run} mid-run, {partial} left some outputs; cold run {cold_time:?}"
+    );
+    assert!(mid_run >= MIN_MID_RUN, "only {mid_run} of {kills} kills hit a running process");
 }
 
 #[test]
