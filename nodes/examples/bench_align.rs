@@ -74,8 +74,8 @@ fn lobe(wi: [f64; 3], wo: [f64; 3]) -> f64 {
 
 /// The whole node on measured texels: a BTF of one lobe in random frames
 /// (tilt <= 25 deg) on a 91-direction ring sampling; preprocessing, one pass
-/// of Algorithm 1 (grid + refinement + sample-domain polishing) and the full
-/// default alignment (up to 4 passes, reference updates, centring).
+/// of Algorithm 1 (grid + refinement) and the full default alignment (up to
+/// 4 passes, reference updates, centring, the final polishing pass).
 fn measured(rng: &mut Rng, pool: &rayon::ThreadPool, threads: usize) {
     let side = 48;
     let s = Sampling::rings(5, 75.0);
@@ -105,18 +105,11 @@ fn measured(rng: &mut Rng, pool: &rayon::ThreadPool, threads: usize) {
         let grid = meso_nodes::align::grid_for(&p);
         let members: Vec<usize> = (0..n).collect();
         let w = Windowed { samples: &m.samples, window: &m.window, projector: &m.projector };
-        let reference = PreparedReference::new(&m.funcs[0]).with_polish(p.polish_iterations, p.polish_cap_deg);
-        for (label, q) in [
-            ("grid + refinement + polishing", p.clone()),
-            ("grid + refinement", AlignParams { polish_iterations: 0, ..p.clone() }),
-        ] {
-            let reference = PreparedReference::new(&m.funcs[0]).with_polish(q.polish_iterations, q.polish_cap_deg);
-            let t = Instant::now();
-            std::hint::black_box(align_to_reference(&grid, &m.funcs, Some(w), &members, &reference, &q));
-            let s1 = t.elapsed().as_secs_f64();
-            println!("  one pass, {label}: {s1:.3} s = {:.0} per second", n as f64 / s1);
-        }
-        drop(reference);
+        let reference = PreparedReference::new(&m.funcs[0]);
+        let t = Instant::now();
+        std::hint::black_box(align_to_reference(&grid, &m.funcs, Some(w), &members, &reference, &p));
+        let s1 = t.elapsed().as_secs_f64();
+        println!("  one pass of Algorithm 1 (grid + refinement): {s1:.3} s = {:.0} per second", n as f64 / s1);
         let t = Instant::now();
         let a = align_measured(&m, &p).unwrap();
         let s2 = t.elapsed().as_secs_f64();

@@ -59,8 +59,8 @@ pub struct AlignParams {
     /// Stop when the total correlation grows by less than this fraction
     /// (0..1). Default: 1e-3.
     pub tolerance: f64,
-    /// Levenberg-Marquardt iterations after the grid search (0 = grid only,
-    /// or straight to the polishing). Default: 3 (it converges in 3 on the
+    /// Levenberg-Marquardt iterations after the grid search (0 = grid only;
+    /// the final polishing pass still runs). Default: 3 (it converges in 3 on the
     /// truth tests; the polishing then works on the samples).
     pub refine_iterations: usize,
     /// Number of separate grid maxima refined; the best refined one wins
@@ -85,8 +85,8 @@ pub struct AlignParams {
     /// plain correlation. Default: false (see the module docs of [`window`]
     /// for the measured effect).
     pub window_normalized: bool,
-    /// Iterations of the sample-domain polishing after the refinement
-    /// ([`polish`]; 0 = off). Default: 12.
+    /// Iterations of the sample-domain polishing ([`polish`]), one final pass
+    /// after Algorithm 1 (0 = off). Default: 12.
     pub polish_iterations: usize,
     /// Polar angle of the reference's trusted cap in the polishing, degrees
     /// (1..=90): only samples whose direction in the reference frame is
@@ -242,9 +242,6 @@ pub struct PreparedReference {
     pub refine_side: RefineReference,
     /// The reference at the sample directions, for the window-normalised refinement.
     pub samples: Option<SampledFactors>,
-    /// Sample-domain polishing ([`polish`]) after the refinement: iterations
-    /// and the cosine of the reference's trusted cap.
-    pub polish: Option<(usize, f64)>,
     pub zero: bool,
 }
 
@@ -254,15 +251,8 @@ impl PreparedReference {
             grid_side: PreparedFactors::new(a),
             refine_side: RefineReference::new(a),
             samples: None,
-            polish: None,
             zero: a.norm2() <= 0.0,
         }
-    }
-
-    /// This reference with sample-domain polishing of every alignment.
-    pub fn with_polish(mut self, iterations: usize, cap_deg: f64) -> Self {
-        self.polish = (iterations > 0).then_some((iterations, cap_deg.to_radians().cos()));
-        self
     }
 
     /// A reference known at the sample directions too.
@@ -276,7 +266,6 @@ impl PreparedReference {
 pub struct AlignWorkspace {
     grid: GridWorkspace,
     values: Vec<f64>,
-    polish: polish::PolishWorkspace,
 }
 
 /// Aligns one reflectance function `b` to a prepared reference: grid
@@ -299,13 +288,11 @@ pub fn align_one(
     }
     ws.values.resize(grid.len(), 0.0);
     grid.correlate4(&reference.grid_side, &PreparedFactors::new(b), &mut ws.grid, &mut ws.values);
-    if refine_iterations == 0 && (reference.polish.is_none() || b_samples.is_none()) {
+    if refine_iterations == 0 {
         let idx = argmax_grid(grid, &ws.values);
         return (grid.rotation(idx), ws.values[idx]);
     }
-    // Each candidate is refined (and polished); the best score wins: the
-    // sample-domain NCC when polishing, else the correlation of eq. 5.13.
-    let mut best: Option<(Mat3, f64, f64)> = None;
+    let mut best: Option<(Mat3, f64)> = None;
     for idx in grid_candidates(grid, &ws.values, candidates) {
         let r0 = grid.rotation(idx);
         let out = match (&reference.samples, b_samples) {
@@ -314,33 +301,12 @@ pub fn align_one(
             }
             _ => refine_rotation(&reference.refine_side, b, &r0, refine_iterations),
         };
-        let (rotation, correlation, score) = match (reference.polish, b_samples) {
-            (Some((iterations, cap_cos)), Some((bs, win))) => {
-                let p = polish::polish_rotation(
-                    &reference.refine_side,
-                    bs,
-                    win,
-                    &out.rotation,
-                    cap_cos,
-                    iterations,
-                    &mut ws.polish,
-                );
-                if p.ncc > 0.0 {
-                    // Reported on the scale of eq. 5.13, like every other correlation.
-                    (p.rotation, reference.refine_side.evaluate(b, &p.rotation).0, p.ncc)
-                } else {
-                    (out.rotation, out.correlation, f64::NEG_INFINITY)
-                }
-            }
-            _ => (out.rotation, out.correlation, out.correlation),
-        };
         // Strictly better only: the first candidate (the grid maximum) wins ties.
-        if best.is_none_or(|(_, _, s)| score > s + 1e-12 * s.abs() + 1e-300) {
-            best = Some((rotation, correlation, score));
+        if best.is_none_or(|(_, c)| out.correlation > c * (1.0 + 1e-12) + 1e-300) {
+            best = Some((out.rotation, out.correlation));
         }
     }
-    let (r, c, _) = best.expect("at least one candidate");
-    (r, c)
+    best.expect("at least one candidate")
 }
 
 const CHUNK: usize = 256;
@@ -583,6 +549,7 @@ fn polish_pass(
     correlations: &mut [f64],
 ) {
     let rr = RefineReference::new(reference);
+    let pr = polish::PolishReference::new(&rr);
     let cap = p.polish_cap_deg.to_radians().cos();
     let current: &[Mat3] = rotations;
     let res: Vec<Option<(Mat3, f64)>> = members
@@ -592,7 +559,7 @@ fn polish_pass(
                 .iter()
                 .map(|&x| {
                     let out = polish::polish_rotation(
-                        &rr,
+                        &pr,
                         &w.samples[x],
                         w.window,
                         &current[x],

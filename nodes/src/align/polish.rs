@@ -21,7 +21,7 @@
 //! light sums over the rank-`K` factors, so one evaluation costs
 //! `O(K L^3 + K n (V + L))`.
 
-use super::refine::RefineReference;
+use super::refine::{solve_spd, RefineReference};
 use super::window::{SampleWindow, SampledFactors};
 use crate::sh::sh_len;
 use crate::sh::wigner::{exp_so3, mat_mul, real_wigner, Mat3};
@@ -37,11 +37,29 @@ pub struct Polished {
     pub iterations: usize,
 }
 
-/// Per-side scratch: the reference factors and their three rotation
-/// derivatives at the samples, and the texel factors.
+/// The reference as the polishing reads it: per side, for every component
+/// `k`, its SH coefficients and their three generator images (`a, G_x a,
+/// G_y a, G_z a`), stacked once so each evaluation rotates one block.
+pub struct PolishReference {
+    l_max: usize,
+    k: usize,
+    sides: [Vec<f64>; 2],
+}
+
+impl PolishReference {
+    pub fn new(r: &RefineReference) -> Self {
+        let stack =
+            |side| (0..r.k).flat_map(|k| (0..4).flat_map(move |t| r.image(side, k, t).iter().copied())).collect();
+        Self { l_max: r.l_max, k: r.k, sides: [stack(0), stack(1)] }
+    }
+}
+
+/// Per-side scratch: the mask weights, the reference factors and their
+/// three rotation derivatives at the samples, and the texel factors.
 #[derive(Default)]
 pub struct PolishWorkspace {
-    coeffs: Vec<f64>,
+    wv: Vec<f64>,
+    wl: Vec<f64>,
     rotated: Vec<f64>,
     view: Vec<f64>,
     light: Vec<f64>,
@@ -116,7 +134,7 @@ fn append_texel(out: &mut Vec<f64>, texel: &[f32]) {
 
 /// One evaluation at rotation `r` with the trusted cap `cos theta >= c0`.
 fn evaluate(
-    reference: &RefineReference,
+    reference: &PolishReference,
     b: &SampledFactors,
     win: &SampleWindow,
     r: &Mat3,
@@ -132,29 +150,26 @@ fn evaluate(
     // Column 2 of R: the reference's normal in the BTF frame.
     let normal = [r[0][2], r[1][2], r[2][2]];
     let h = 0.5 * win.half_width;
-    let weights = |q: &crate::sh::Quadrature| -> Vec<f64> {
-        q.dirs
-            .iter()
-            .zip(&q.weights)
-            .map(|(w, a)| a * step(w[0] * normal[0] + w[1] * normal[1] + w[2] * normal[2], c0, h))
-            .collect()
+    let weights = |q: &crate::sh::Quadrature, out: &mut Vec<f64>| {
+        out.clear();
+        out.extend(
+            q.dirs
+                .iter()
+                .zip(&q.weights)
+                .map(|(w, a)| a * step(w[0] * normal[0] + w[1] * normal[1] + w[2] * normal[2], c0, h)),
+        );
     };
-    let (wv, wl) = (weights(&win.views), weights(&win.lights));
     let count = vectors + kb;
-    let PolishWorkspace { coeffs, rotated, view, light, gv, gl, scaled } = ws;
+    let PolishWorkspace { wv, wl, rotated, view, light, gv, gl, scaled } = ws;
+    weights(&win.views, wv);
+    weights(&win.lights, wl);
     for (side, (y, s, texel, values, g, w)) in [
-        (0, (win.basis_views(), nv, &b.view, view, &mut *gv, &wv)),
-        (1, (win.basis_lights(), nl, &b.light, light, &mut *gl, &wl)),
+        (0, (win.basis_views(), nv, &b.view, view, &mut *gv, &*wv)),
+        (1, (win.basis_lights(), nl, &b.light, light, &mut *gl, &*wl)),
     ] {
-        coeffs.clear();
-        for k in 0..ka {
-            for t in 0..4 {
-                coeffs.extend_from_slice(reference.image(side, k, t));
-            }
-        }
         rotated.clear();
         rotated.resize(vectors * n, 0.0);
-        for (src, dst) in coeffs.chunks_exact(n).zip(rotated.chunks_exact_mut(n)) {
+        for (src, dst) in reference.sides[side].chunks_exact(n).zip(rotated.chunks_exact_mut(n)) {
             d.apply(src, dst);
         }
         side_values(y, n, rotated, vectors, values);
@@ -196,36 +211,14 @@ fn evaluate(
     out
 }
 
-/// Solves `(h + lambda diag(h)) x = g` for a 3x3 symmetric `h` by Cholesky.
+/// Solves `(h + lambda diag(h)) x = g` for a 3x3 symmetric `h`.
 fn solve_damped(h: &[[f64; 3]; 3], g: [f64; 3], lambda: f64) -> Option<[f64; 3]> {
     let scale = (0..3).map(|i| h[i][i]).fold(0.0, f64::max).max(f64::MIN_POSITIVE);
     let mut m = *h;
     for (i, row) in m.iter_mut().enumerate() {
         row[i] += lambda * (h[i][i] + 1e-9 * scale);
     }
-    let mut l = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..=i {
-            let s = m[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
-            if i == j {
-                if !(s > 0.0 && s.is_finite()) {
-                    return None;
-                }
-                l[i][i] = s.sqrt();
-            } else {
-                l[i][j] = s / l[j][j];
-            }
-        }
-    }
-    let mut y = [0.0; 3];
-    for i in 0..3 {
-        y[i] = (g[i] - (0..i).map(|k| l[i][k] * y[k]).sum::<f64>()) / l[i][i];
-    }
-    let mut x = [0.0; 3];
-    for i in (0..3).rev() {
-        x[i] = (y[i] - (i + 1..3).map(|k| l[k][i] * x[k]).sum::<f64>()) / l[i][i];
-    }
-    Some(x)
+    solve_spd(&m, g)
 }
 
 /// Refines `start` to a local maximum of the sample-domain normalised
@@ -234,7 +227,7 @@ fn solve_damped(h: &[[f64; 3]; 3], g: [f64; 3], lambda: f64) -> Option<[f64; 3]>
 /// frame. Never lowers the objective; returns `start` with `ncc = 0` where
 /// the objective is undefined (no overlap, zero functions).
 pub fn polish_rotation(
-    reference: &RefineReference,
+    reference: &PolishReference,
     b: &SampledFactors,
     win: &SampleWindow,
     start: &Mat3,
@@ -342,7 +335,7 @@ mod tests {
         let a = reference(l, &mut rng);
         let s = Sampling::rings(6, 75.0);
         let win = SampleWindow::new(l, &s, &s);
-        let prep = RefineReference::new(&a);
+        let prep = PolishReference::new(&RefineReference::new(&a));
         let mut ws = PolishWorkspace::default();
         for (truth, start) in [
             (exp_so3([0.2, -0.15, 0.6]), exp_so3([0.3, -0.05, 0.5])),
@@ -369,7 +362,7 @@ mod tests {
         let a = reference(l, &mut rng);
         let s = Sampling::rings(4, 75.0);
         let win = SampleWindow::new(l, &s, &s);
-        let prep = RefineReference::new(&a);
+        let prep = PolishReference::new(&RefineReference::new(&a));
         let b = sampled(&reference(l, &mut rng), &exp_so3([0.1, 0.2, 0.3]), &s);
         let mut ws = PolishWorkspace::default();
         // No cap (c0 far below -1): the mask is constant, so N and E_a are

@@ -104,7 +104,7 @@ impl RefineReference {
 
 /// Solves the symmetric 3x3 system `m x = g` by Cholesky; `None` unless
 /// `m` is positive definite.
-fn solve_spd(m: &[[f64; 3]; 3], g: [f64; 3]) -> Option<[f64; 3]> {
+pub(super) fn solve_spd(m: &[[f64; 3]; 3], g: [f64; 3]) -> Option<[f64; 3]> {
     let mut l = [[0.0; 3]; 3];
     for i in 0..3 {
         for j in 0..=i {

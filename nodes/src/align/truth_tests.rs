@@ -410,7 +410,7 @@ fn diag_polish_at_truth() {
             .map(|j| rotation_angle(&mat_mul(&transpose(&back[j]), &found[j])).to_degrees())
             .fold(0.0, f64::max)
     );
-    let prep = RefineReference::new(&a.references[0]);
+    let prep = polish::PolishReference::new(&RefineReference::new(&a.references[0]));
     let cap = p.polish_cap_deg.to_radians().cos();
     let mut ws = polish::PolishWorkspace::default();
     for x in 0..found.len() {
