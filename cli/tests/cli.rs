@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{fnv, meso, Dir, Watch, RECIPE};
+use common::{fnv, meso, statuses, Dir, Watch, RECIPE};
 use std::path::{Path, PathBuf};
 use std::process::{Output, Stdio};
 use std::time::{Duration, Instant};
@@ -13,15 +13,6 @@ use std::time::{Duration, Instant};
 fn json(out: &Output) -> serde_json::Value {
     assert!(out.status.success() || out.status.code() == Some(1), "{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
-}
-
-fn statuses(v: &serde_json::Value) -> Vec<(String, String)> {
-    v["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|n| (n["name"].as_str().unwrap().to_string(), n["status"].as_str().unwrap().to_string()))
-        .collect()
 }
 
 fn pairs(list: &[(&str, &str)]) -> Vec<(String, String)> {

@@ -32,12 +32,7 @@ fn png(path: &Path, seed: u32) {
 fn statuses(line: &str) -> BTreeMap<String, String> {
     let v: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
     assert_eq!(v["ok"], true, "{line}");
-    v["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|n| (n["name"].as_str().unwrap().to_string(), n["status"].as_str().unwrap().to_string()))
-        .collect()
+    common::statuses(&v).into_iter().collect()
 }
 
 #[test]

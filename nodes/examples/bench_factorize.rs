@@ -161,24 +161,14 @@ fn main() {
     // (`decode-loop [IMAGES] [batch]`, threads from RAYON_NUM_THREADS) ----
     if only == "decode-loop" {
         let images: usize = std::env::args().nth(2).and_then(|s| s.parse().ok()).unwrap_or(5000);
-        decode_loop(&a, k, images, &dir);
+        decode_loop(&a, k, images);
         return;
     }
 
     // ---- 3. whole-image decode ----
     if only.is_empty() || only == "decode" {
         let (w, h, ch) = (128, 128, 3);
-        let t = truncated_svd(&a, k, Solver::Randomized { oversample: 10, power_iters: 2 }, 7).unwrap();
-        // the benchmark matrix's factors in three channels (mean 1 as in test_matrix)
-        let chans: Vec<_> = (0..ch).map(|_| (t.clone(), vec![1.0; m])).collect();
-        let f: Factorized = global_from_svd(
-            w,
-            h,
-            meso_nodes::Sampling::bonn81(),
-            meso_nodes::Sampling::bonn81(),
-            ColourTransform::identity(ch),
-            &chans,
-        );
+        let f = bench_factorized(&a, k);
         let mut img = vec![0f32; w * h * ch];
         let reps = 200;
         let t0 = Instant::now();
@@ -229,29 +219,34 @@ fn main() {
     }
 }
 
-/// The benchmark's DFMF file (128x128x3 texels, 81x81 directions, K = 33, f16).
-fn bench_dfmf(a: &RowMat, k: usize, dir: &std::path::Path) -> (meso_nodes::formats::Dfmf, Vec<u8>) {
+/// The benchmark matrix's rank-`k` factors in three channels of 128 x 128
+/// texels, 81 x 81 directions (mean 1 as in `test_matrix`).
+fn bench_factorized(a: &RowMat, k: usize) -> Factorized {
     let (w, h, ch, m) = (128, 128, 3, a.cols);
     let t = truncated_svd(a, k, Solver::Randomized { oversample: 10, power_iters: 2 }, 7).unwrap();
     let chans: Vec<_> = (0..ch).map(|_| (t.clone(), vec![1.0; m])).collect();
-    let f: Factorized = global_from_svd(
+    global_from_svd(
         w,
         h,
         meso_nodes::Sampling::bonn81(),
         meso_nodes::Sampling::bonn81(),
         ColourTransform::identity(ch),
         &chans,
-    );
+    )
+}
+
+/// The benchmark's DFMF file (128x128x3 texels, 81x81 directions, K = 33, f16).
+fn bench_dfmf(a: &RowMat, k: usize) -> (meso_nodes::formats::Dfmf, Vec<u8>) {
+    let f = bench_factorized(a, k);
     let parts = meso_nodes::adapters::io::dfmf_parts(&f).expect("a global factorization");
     let bytes = meso_nodes::formats::encode_dfmf(&parts).unwrap();
-    let _ = dir;
     (meso_nodes::formats::read_dfmf_bytes(&bytes).unwrap(), bytes)
 }
 
 /// `images` whole-image DFMF decodes in a loop, for `perf record` (threads
 /// from RAYON_NUM_THREADS).
-fn decode_loop(a: &RowMat, k: usize, images: usize, dir: &std::path::Path) {
-    let (dfmf, _) = bench_dfmf(a, k, dir);
+fn decode_loop(a: &RowMat, k: usize, images: usize) {
+    let (dfmf, _) = bench_dfmf(a, k);
     let (w, h, c) = (dfmf.width(), dfmf.height(), dfmf.channels());
     let batched = std::env::args().nth(3).as_deref() == Some("batch");
     let (t0, cpu0) = (Instant::now(), cpu_seconds());

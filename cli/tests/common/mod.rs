@@ -1,5 +1,5 @@
 //! Fixtures shared by the `meso` binary's integration tests (`cli.rs`,
-//! `faults.rs`): a temporary working directory with a small recipe, image
+//! `faults.rs`, `watch_analogy.rs`): a temporary working directory with a small recipe, image
 //! writers, and ways to run the binary in it.
 // Each test crate compiles this module on its own and uses part of it.
 #![allow(dead_code)]
@@ -99,6 +99,16 @@ pub fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
         .collect();
     v.sort();
     v
+}
+
+/// Node name and status of every node in a `--json` report, in report order.
+pub fn statuses(v: &serde_json::Value) -> Vec<(String, String)> {
+    v["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| (n["name"].as_str().unwrap().to_string(), n["status"].as_str().unwrap().to_string()))
+        .collect()
 }
 
 /// FNV-1a, an independent content fingerprint for comparing outputs.
