@@ -129,6 +129,10 @@ pub enum AlignError {
     BadFrame { texel: usize },
     #[error("{clusters} clusters requested for {texels} texels")]
     TooManyClusters { clusters: usize, texels: usize },
+    #[error("the aligned BTF: {0}")]
+    Btf(#[from] crate::BtfError),
+    #[error("the aligned BTF has {got} view/light directions, restoring needs the local sampling of the target's {expected}")]
+    LocalSampling { expected: usize, got: usize },
 }
 
 impl AlignParams {

@@ -1,26 +1,65 @@
 //! Angular reparameterization of a BTF into per-texel local frames and back
 //! (dissertation ch. 5: `B_Phi(wi, x, wo) = B(R_x^T wi, x, R_x^T wo)` for
 //! the data expressed in the frame; here with `R_x` mapping the local frame
-//! to the BTF's, the local-frame sample at direction `w` is read from the
-//! original at `R_x w`). Every texel's view and light directions are
-//! resampled by [`crate::Sampling::interpolate`] (three nearest samples,
-//! inverse-angle weights, a partition of unity), so the result stays within
-//! the range of the data. A direction rotated below the horizon reads its
-//! nearest measured directions (clamping); `restore` applies `R_x^T`, so
-//! `restore(reparameterize(b))` equals `b` up to the interpolation error.
+//! to the BTF's, the local-frame sample at direction `u` is the original at
+//! `R_x u`).
+//!
+//! Decoding ([`restore`]) is what a renderer does: read the local-frame data
+//! at `R_x^T w` for every measured direction `w`, by barycentric
+//! interpolation ([`crate::btf::Triangulation`]) on the [`local_sampling`],
+//! which adds one ring beyond the measured ones so that a texel tilted by up
+//! to a ring spacing still interpolates rather than clamps. Encoding
+//! ([`reparameterize`]) is the regularised inverse of that decode, per
+//! texel: with `Q` the decode's interpolation and `P` the direct resampling
+//! (local direction `u` reads the original at `R_x u`),
+//! `A = argmin |Q A Q^T - B|^2 + lambda |A - P B P^T|^2`.
+//! So `restore(reparameterize(b))` returns `b` up to `O(lambda)`, and the
+//! error of a factorization of `A` reaches the original directions through
+//! interpolation, which does not amplify it. The previous scheme (resample
+//! forward, invert on decode) amplified the truncation error wherever the
+//! forward resampling was ill-conditioned, and lost more to its
+//! reparameterization round trip than a rank-8 factorization did.
 
 use super::{AlignError, Frames};
+use crate::btf::{Triangulation, DEFAULT_MEMORY_BUDGET};
 use crate::sh::wigner::{mat_vec, transpose, Mat3};
-use crate::{Btf, Sampling};
+use crate::{Btf, Direction, Sampling};
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
-fn check(btf: &Btf, frames: &Frames) -> Result<(), AlignError> {
-    if frames.width() != btf.width() || frames.height() != btf.height() {
+/// Weight of the direct resampling in [`reparameterize`]: it decides the
+/// local samples that no measured direction reads (the extra ring, and
+/// regions a large tilt rotates away) and damps the inverse where the decode
+/// is ill-conditioned. Chosen on the synthetic and gravel BTFs of the truth
+/// tests (0.002 and 0.05 both lose 10 to 15 points of compression gain at
+/// rank 8).
+pub const REPARAM_LAMBDA: f64 = 0.01;
+
+/// The directions of the aligned BTF: `s` and one more ring, one ring
+/// spacing beyond its outermost (at most 105 degrees), with as many
+/// azimuths per unit of circumference as the outermost ring.
+pub fn local_sampling(s: &Sampling) -> Sampling {
+    let dirs = s.directions();
+    let tmax = dirs.iter().map(|d| d.theta_deg).fold(0.0, f64::max);
+    let outer: Vec<&Direction> = dirs.iter().filter(|d| d.theta_deg > tmax - 0.5).collect();
+    let inner = dirs.iter().map(|d| d.theta_deg).filter(|&t| t <= tmax - 0.5).fold(f64::NEG_INFINITY, f64::max);
+    let spacing = if inner.is_finite() { tmax - inner } else { tmax.max(15.0) };
+    let theta = (tmax + spacing).min(105.0);
+    let scale = if tmax < 1.0 { 0.0 } else { theta.to_radians().sin() / tmax.to_radians().sin() };
+    let count = ((outer.len() as f64 * scale).round() as usize).clamp(6, 720);
+    let offset = outer.first().map_or(0.0, |d| d.phi_deg);
+    let mut out = dirs.to_vec();
+    out.extend((0..count).map(|k| Direction::new(theta, offset + k as f64 * 360.0 / count as f64)));
+    Sampling::custom(&format!("{}+ring", s.name), out)
+}
+
+fn check(width: usize, height: usize, frames: &Frames) -> Result<(), AlignError> {
+    if frames.width() != width || frames.height() != height {
         return Err(AlignError::FrameShape {
             frames_w: frames.width(),
             frames_h: frames.height(),
-            btf_w: btf.width(),
-            btf_h: btf.height(),
+            btf_w: width,
+            btf_h: height,
         });
     }
     if let Some(texel) = (0..frames.texels()).find(|&j| frames.raw(j).iter().any(|x| !x.is_finite())) {
@@ -29,139 +68,115 @@ fn check(btf: &Btf, frames: &Frames) -> Result<(), AlignError> {
     Ok(())
 }
 
-fn weights(s: &Sampling, r: &Mat3) -> Vec<Vec<(usize, f64)>> {
-    s.vectors().iter().map(|v| s.interpolate(mat_vec(r, *v))).collect()
-}
-
-fn resample(btf: &Btf, frames: &Frames, inverse: bool) -> Result<Btf, AlignError> {
-    check(btf, frames)?;
-    let (nv, nl) = (btf.views().len(), btf.lights().len());
-    let a = nv * nl;
-    let channels = btf.channels();
-    let texels = btf.texels();
-    // Per texel: C resampled V x L matrices; scattered into channel-major storage after.
-    let per: Vec<Vec<f32>> = (0..texels)
-        .into_par_iter()
-        .map(|j| {
-            let r = frames.rotation(j);
-            let r = if inverse { transpose(&r) } else { r };
-            let wv = weights(btf.views(), &r);
-            let wl = weights(btf.lights(), &r);
-            let mut out = vec![0.0f32; channels * a];
-            for c in 0..channels {
-                let src = btf.reflectance(c, j);
-                let dst = &mut out[c * a..(c + 1) * a];
-                for (v, wvv) in wv.iter().enumerate() {
-                    for (l, wll) in wl.iter().enumerate() {
-                        let mut s = 0.0f64;
-                        for &(iv, x) in wvv {
-                            for &(il, y) in wll {
-                                s += x * y * src[iv * nl + il] as f64;
-                            }
-                        }
-                        dst[v * nl + l] = s as f32;
-                    }
-                }
-            }
-            out
-        })
-        .collect();
-    let mut data = vec![0.0f32; channels * texels * a];
-    for (j, o) in per.iter().enumerate() {
-        for c in 0..channels {
-            data[(c * texels + j) * a..(c * texels + j + 1) * a].copy_from_slice(&o[c * a..(c + 1) * a]);
-        }
-    }
-    Ok(Btf::from_data(btf.width(), btf.height(), channels, btf.views().clone(), btf.lights().clone(), data)
-        .expect("same shape as the input"))
-}
-
-/// The BTF expressed in the texels' local frames (same samplings).
-pub fn reparameterize(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
-    resample(btf, frames, false)
-}
-
-/// Inverse of [`reparameterize`] by interpolation: reads the local-frame
-/// data at `R_x^T w`. Blurs a second time, so the round trip
-/// `restore_interpolated(reparameterize(b))` loses more than either step.
-pub fn restore_interpolated(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
-    resample(btf, frames, true)
-}
-
-/// Default regularisation of [`restore`].
-pub const RESTORE_LAMBDA: f64 = 0.05;
-
-/// Row-major `V x V` matrix of the resampling at `R w_v` (row `v`).
-fn interp_matrix(s: &Sampling, r: &Mat3) -> nalgebra::DMatrix<f64> {
-    let n = s.len();
-    let mut m = nalgebra::DMatrix::zeros(n, n);
-    for (v, w) in weights(s, r).into_iter().enumerate() {
-        for (i, x) in w {
-            m[(v, i)] += x;
+/// `rows x cols` matrix whose row `k` interpolates `tri` at `r points[k]`.
+fn interp_matrix(tri: &Triangulation, points: &Sampling, r: &Mat3) -> DMatrix<f64> {
+    let mut m = DMatrix::zeros(points.len(), tri.sampling().len());
+    for (k, v) in points.vectors().iter().enumerate() {
+        for (i, x) in tri.weights(mat_vec(r, *v)) {
+            m[(k, i)] += x;
         }
     }
     m
 }
 
-/// Inverse of [`reparameterize`] as a regularised least-squares problem:
-/// per texel, with `P = P_v (x) P_l` the (separable) resampling that
-/// [`reparameterize`] applied and `Q` the interpolating inverse,
-/// `B = argmin |P B - A|^2 + lambda |B - Q A|^2`. For `A = P B0` with `P`
-/// of full rank this returns `B0` up to `O(lambda)`, so the round trip does
-/// not blur twice; samples that `P` never read fall back to `Q A`. Solved in
-/// the eigenbases of `P_v^T P_v` and `P_l^T P_l`:
-/// `B = U_v [(U_v^T R U_l) / (s_v s_l^T + lambda)] U_l^T`.
-pub fn restore(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
-    restore_regularized(btf, frames, RESTORE_LAMBDA)
-}
-
-/// [`restore`] with an explicit `lambda > 0`.
-pub fn restore_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Result<Btf, AlignError> {
-    check(btf, frames)?;
-    let (views, lights) = (btf.views(), btf.lights());
-    let (nv, nl) = (views.len(), lights.len());
-    let a = nv * nl;
-    let channels = btf.channels();
-    let texels = btf.texels();
-    let per: Vec<Vec<f32>> = (0..texels)
-        .into_par_iter()
-        .map(|j| {
-            let r = frames.rotation(j);
-            let rt = transpose(&r);
-            let (pv, pl) = (interp_matrix(views, &r), interp_matrix(lights, &r));
-            let (qv, ql) = (interp_matrix(views, &rt), interp_matrix(lights, &rt));
-            let ev = (pv.transpose() * &pv).symmetric_eigen();
-            let el = (pl.transpose() * &pl).symmetric_eigen();
-            let mut out = vec![0.0f32; channels * a];
-            for c in 0..channels {
-                let src = btf.reflectance(c, j);
-                let am = nalgebra::DMatrix::from_fn(nv, nl, |v, l| src[v * nl + l] as f64);
-                let rhs = pv.transpose() * &am * &pl + (&qv * &am * ql.transpose()) * lambda;
-                let mut cm = ev.eigenvectors.transpose() * rhs * &el.eigenvectors;
-                for v in 0..nv {
-                    for l in 0..nl {
-                        cm[(v, l)] /= ev.eigenvalues[v].max(0.0) * el.eigenvalues[l].max(0.0) + lambda;
-                    }
-                }
-                let b = &ev.eigenvectors * cm * el.eigenvectors.transpose();
-                let dst = &mut out[c * a..(c + 1) * a];
-                for v in 0..nv {
-                    for l in 0..nl {
-                        dst[v * nl + l] = b[(v, l)] as f32;
-                    }
-                }
-            }
-            out
-        })
-        .collect();
+/// Scatters per-texel `C x A` blocks into channel-major storage.
+fn assemble(per: Vec<Vec<f32>>, texels: usize, channels: usize, a: usize) -> Vec<f32> {
     let mut data = vec![0.0f32; channels * texels * a];
     for (j, o) in per.iter().enumerate() {
         for c in 0..channels {
             data[(c * texels + j) * a..(c * texels + j + 1) * a].copy_from_slice(&o[c * a..(c + 1) * a]);
         }
     }
-    Ok(Btf::from_data(btf.width(), btf.height(), channels, views.clone(), lights.clone(), data)
-        .expect("same shape as the input"))
+    data
+}
+
+fn matrix(src: &[f32], rows: usize, cols: usize) -> DMatrix<f64> {
+    DMatrix::from_fn(rows, cols, |v, l| src[v * cols + l] as f64)
+}
+
+/// The BTF expressed in the texels' local frames, on the
+/// [`local_sampling`]s of its view and light samplings.
+pub fn reparameterize(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
+    reparameterize_regularized(btf, frames, REPARAM_LAMBDA)
+}
+
+/// [`reparameterize`] with an explicit `lambda > 0`. Solved per texel in the
+/// eigenbases of the decode's `Q_v^T Q_v` and `Q_l^T Q_l`:
+/// `A = U_v [(U_v^T (Q_v^T B Q_l + lambda P_v B P_l^T) U_l) / (s_v s_l^T + lambda)] U_l^T`.
+pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Result<Btf, AlignError> {
+    check(btf.width(), btf.height(), frames)?;
+    let (views, lights) = (btf.views(), btf.lights());
+    let (lv, ll) = (local_sampling(views), local_sampling(lights));
+    let (to, from) = ((Triangulation::new(views), Triangulation::new(lights)), (Triangulation::new(&lv), Triangulation::new(&ll)));
+    let (nv, nl, mv, ml) = (views.len(), lights.len(), lv.len(), ll.len());
+    let (channels, texels) = (btf.channels(), btf.texels());
+    Btf::zeros(1, 1, 1, lv.clone(), ll.clone(), DEFAULT_MEMORY_BUDGET / texels.max(1) as u64 / channels as u64)?;
+    let per: Vec<Vec<f32>> = (0..texels)
+        .into_par_iter()
+        .map(|j| {
+            let r = frames.rotation(j);
+            let rt = transpose(&r);
+            let (qv, ql) = (interp_matrix(&from.0, views, &rt), interp_matrix(&from.1, lights, &rt));
+            let (pv, pl) = (interp_matrix(&to.0, &lv, &r), interp_matrix(&to.1, &ll, &r));
+            let ev = (qv.transpose() * &qv).symmetric_eigen();
+            let el = (ql.transpose() * &ql).symmetric_eigen();
+            let mut out = vec![0.0f32; channels * mv * ml];
+            for c in 0..channels {
+                let b = matrix(btf.reflectance(c, j), nv, nl);
+                let rhs = qv.transpose() * &b * &ql + (&pv * &b * pl.transpose()) * lambda;
+                let mut cm = ev.eigenvectors.transpose() * rhs * &el.eigenvectors;
+                for v in 0..mv {
+                    for l in 0..ml {
+                        cm[(v, l)] /= ev.eigenvalues[v].max(0.0) * el.eigenvalues[l].max(0.0) + lambda;
+                    }
+                }
+                let a = &ev.eigenvectors * cm * el.eigenvectors.transpose();
+                for v in 0..mv {
+                    for l in 0..ml {
+                        out[c * mv * ml + v * ml + l] = a[(v, l)] as f32;
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let data = assemble(per, texels, channels, mv * ml);
+    Ok(Btf::from_data(btf.width(), btf.height(), channels, lv, ll, data)?)
+}
+
+/// Inverse of [`reparameterize`]: the aligned BTF (or a decoded
+/// factorization of it) read at `R_x^T w` for every direction `w` of the
+/// original `views` and `lights`.
+pub fn restore(aligned: &Btf, frames: &Frames, views: &Sampling, lights: &Sampling) -> Result<Btf, AlignError> {
+    check(aligned.width(), aligned.height(), frames)?;
+    for (s, got) in [(views, aligned.views()), (lights, aligned.lights())] {
+        if local_sampling(s).directions() != got.directions() {
+            return Err(AlignError::LocalSampling { expected: s.len(), got: got.len() });
+        }
+    }
+    let (from_v, from_l) = (Triangulation::new(aligned.views()), Triangulation::new(aligned.lights()));
+    let (mv, ml) = (aligned.views().len(), aligned.lights().len());
+    let (nv, nl) = (views.len(), lights.len());
+    let (channels, texels) = (aligned.channels(), aligned.texels());
+    let per: Vec<Vec<f32>> = (0..texels)
+        .into_par_iter()
+        .map(|j| {
+            let rt = transpose(&frames.rotation(j));
+            let (qv, ql) = (interp_matrix(&from_v, views, &rt), interp_matrix(&from_l, lights, &rt));
+            let mut out = vec![0.0f32; channels * nv * nl];
+            for c in 0..channels {
+                let b = &qv * matrix(aligned.reflectance(c, j), mv, ml) * ql.transpose();
+                for v in 0..nv {
+                    for l in 0..nl {
+                        out[c * nv * nl + v * nl + l] = b[(v, l)] as f32;
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let data = assemble(per, texels, channels, nv * nl);
+    Ok(Btf::from_data(aligned.width(), aligned.height(), channels, views.clone(), lights.clone(), data)?)
 }
 
 #[cfg(test)]
@@ -169,63 +184,90 @@ mod tests {
     use super::*;
     use crate::sh::wigner::{euler_zyz, IDENTITY};
 
-    #[test]
-    fn identity_frames_leave_the_btf_unchanged_and_shapes_are_checked() {
-        let s = Sampling::rings(2, 60.0);
-        let mut b = Btf::zeros(2, 2, 2, s.clone(), s.clone(), 1 << 24).unwrap();
+    fn rms(a: &Btf, b: &Btf) -> f64 {
+        let s: f64 = a.data().iter().zip(b.data()).map(|(p, q)| ((p - q) as f64).powi(2)).sum();
+        (s / a.data().len() as f64).sqrt()
+    }
+
+    fn patterned(s: &Sampling, w: usize) -> Btf {
+        let mut b = Btf::zeros(w, 1, 2, s.clone(), s.clone(), 1 << 26).unwrap();
         for (i, x) in b.data_mut().iter_mut().enumerate() {
-            *x = (i as f32 * 0.37).sin();
+            *x = 1.0 + (i as f32 * 0.37).sin();
         }
-        let f = Frames::from_rotations(2, 2, &[IDENTITY; 4]);
-        assert_eq!(reparameterize(&b, &f).unwrap(), b);
-        let wrong = Frames::identity(3, 1);
-        assert!(matches!(reparameterize(&b, &wrong), Err(AlignError::FrameShape { .. })));
+        b
     }
 
     #[test]
-    fn a_rotation_about_the_normal_by_a_sampling_symmetry_permutes_samples_exactly() {
-        // rings(2, 60): 6 and 12 azimuths per ring, so a twist of 60 degrees maps
-        // samples onto samples; reparameterize then restore is exact.
+    fn the_local_sampling_adds_one_ring_beyond_the_outermost() {
+        let s = Sampling::bonn81();
+        let l = local_sampling(&s);
+        assert_eq!(&l.directions()[..81], s.directions());
+        let extra = &l.directions()[81..];
+        assert_eq!(extra.len(), 25, "24 azimuths at 75 degrees, scaled by sin 90 / sin 75");
+        assert!(extra.iter().all(|d| (d.theta_deg - 90.0).abs() < 1e-9));
+        assert_eq!(local_sampling(&Sampling::custom("one", vec![Direction::new(0.0, 0.0)])).len(), 7);
+    }
+
+    #[test]
+    fn identity_frames_round_trip_exactly_and_shapes_are_checked() {
         let s = Sampling::rings(2, 60.0);
-        let mut b = Btf::zeros(1, 1, 1, s.clone(), s.clone(), 1 << 24).unwrap();
-        for (i, x) in b.data_mut().iter_mut().enumerate() {
-            *x = (i as f32 * 0.11).cos();
+        let b = patterned(&s, 4);
+        let f = Frames::from_rotations(4, 1, &[IDENTITY; 4]);
+        let a = reparameterize(&b, &f).unwrap();
+        assert_eq!(a.views().len(), local_sampling(&s).len());
+        // The measured directions keep their values; the extra ring reads the outer one.
+        for v in 0..s.len() {
+            for l in 0..s.len() {
+                assert!((a.get(1, 2, 0, v, l) - b.get(1, 2, 0, v, l)).abs() < 1e-5);
+            }
         }
+        assert!(rms(&restore(&a, &f, &s, &s).unwrap(), &b) < 1e-6);
+        assert!(matches!(reparameterize(&b, &Frames::identity(3, 1)), Err(AlignError::FrameShape { .. })));
+        assert!(matches!(restore(&b, &f, &s, &s), Err(AlignError::LocalSampling { .. })));
+    }
+
+    #[test]
+    fn a_twist_by_a_sampling_symmetry_permutes_samples_exactly() {
+        // rings(2, 60): 6 and 12 azimuths per ring, so a twist of 60 degrees maps
+        // samples onto samples: the local sample at u is the original at R u.
+        let s = Sampling::rings(2, 60.0);
+        let b = patterned(&s, 1);
         let r = euler_zyz(std::f64::consts::FRAC_PI_3, 0.0, 0.0);
         let f = Frames::from_rotations(1, 1, &[r]);
         let a = reparameterize(&b, &f).unwrap();
-        // Local-frame sample at w equals the original at R w.
         for v in 0..s.len() {
             let rv = s.nearest(mat_vec(&r, s.vector(v)));
             for l in 0..s.len() {
                 let rl = s.nearest(mat_vec(&r, s.vector(l)));
-                assert!((a.get(0, 0, 0, v, l) - b.get(0, 0, 0, rv, rl)).abs() < 1e-5);
+                assert!((a.get(0, 0, 1, v, l) - b.get(0, 0, 1, rv, rl)).abs() < 1e-5);
             }
         }
-        for back in [restore(&a, &f).unwrap(), restore_interpolated(&a, &f).unwrap()] {
-            let e = back.data().iter().zip(b.data()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-            assert!(e < 1e-5, "{e}");
-        }
+        assert!(rms(&restore(&a, &f, &s, &s).unwrap(), &b) < 1e-5);
     }
 
     #[test]
-    fn least_squares_restore_undoes_a_full_rank_resampling_up_to_the_regularisation() {
-        // After a 7 degree tilt the forward resampling still reads almost every
-        // sample of rings(3, 60), so the least-squares inverse recovers the data
-        // nearly exactly (measured 0.012 RMS on values in [0, 2]), while
-        // interpolating back blurs a second time (0.47).
+    fn tilted_frames_round_trip_up_to_the_regularisation_and_errors_are_not_amplified() {
+        // Tilts of 3 to 12 degrees stay inside the extra ring: the round trip is
+        // exact up to O(lambda) (on this white-noise-like pattern in [0, 2], RMS 1.2:
+        // measured 0.0053, 0.027 and 0.085 at lambda 1e-4, 1e-3, 1e-2); an error added to the aligned data reaches the original
+        // directions through interpolation, so its RMS does not grow.
         let s = Sampling::rings(3, 60.0);
-        let mut b = Btf::zeros(1, 1, 1, s.clone(), s.clone(), 1 << 24).unwrap();
-        for (i, x) in b.data_mut().iter_mut().enumerate() {
-            *x = 1.0 + (i as f32 * 0.37).sin();
+        let b = patterned(&s, 3);
+        let rots = [euler_zyz(0.4, 3f64.to_radians(), -0.2), euler_zyz(2.0, 7f64.to_radians(), 0.5), euler_zyz(-1.0, 12f64.to_radians(), 0.0)];
+        let f = Frames::from_rotations(3, 1, &rots);
+        let trip = |lambda| rms(&restore(&reparameterize_regularized(&b, &f, lambda).unwrap(), &f, &s, &s).unwrap(), &b);
+        let (finer, fine, default) = (trip(1e-4), trip(1e-3), trip(REPARAM_LAMBDA));
+        assert!(finer < 0.5 * fine && fine < 0.5 * default && default < 0.1, "{finer} {fine} {default}");
+        let mut a = reparameterize(&b, &f).unwrap();
+        let clean = restore(&a, &f, &s, &s).unwrap();
+        let mut noise = 0.0f64;
+        for (i, x) in a.data_mut().iter_mut().enumerate() {
+            let e = 0.1 * ((i * 7919 % 1000) as f32 / 500.0 - 1.0);
+            *x += e;
+            noise += (e as f64).powi(2);
         }
-        let f = Frames::from_rotations(1, 1, &[euler_zyz(0.4, 7f64.to_radians(), -0.2)]);
-        let a = reparameterize(&b, &f).unwrap();
-        let err = |x: &Btf| {
-            let s: f64 = x.data().iter().zip(b.data()).map(|(p, q)| ((p - q) as f64).powi(2)).sum();
-            (s / x.data().len() as f64).sqrt()
-        };
-        let (ls, ip) = (err(&restore_regularized(&a, &f, 1e-6).unwrap()), err(&restore_interpolated(&a, &f).unwrap()));
-        assert!(ls < 0.05 * ip, "least squares {ls}, interpolated {ip}");
+        let noise = (noise / a.data().len() as f64).sqrt();
+        let through = rms(&restore(&a, &f, &s, &s).unwrap(), &clean);
+        assert!(through <= noise, "{through} > {noise}");
     }
 }

@@ -119,7 +119,7 @@ fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let aligned = reparameterize(&btf, &frames).unwrap();
     for r in [1, 2, 4] {
         let before = rmse(&rank_r(&btf, r), &btf);
-        let after = rmse(&restore(&rank_r(&aligned, r), &frames).unwrap(), &btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), &frames, btf.views(), btf.lights()).unwrap(), &btf);
         eprintln!(
             "rank {r}: RMSE before {before:.5}, after alignment {after:.5} ({:.1}% lower)",
             100.0 * (1.0 - after / before)
@@ -151,16 +151,7 @@ fn synth_case() -> (Btf, Vec<Mat3>, Vec<f64>) {
     let s = Sampling::rings(env("DIAG_RINGS", 5.0) as usize, 75.0);
     let out =
         synthesize(&SynthInputs { height: &height, tangents: Some(&tangents), albedo: None }, &s, &s, &params).unwrap();
-    let (n, t) = (&out.truth.normals, &out.truth.tangents);
-    let mut frames = Vec::new();
-    for y in 0..h {
-        for x in 0..w {
-            let nv = [n.get(x, y, 0) as f64, n.get(x, y, 1) as f64, n.get(x, y, 2) as f64];
-            let tv = [t.get(x, y, 0) as f64, t.get(x, y, 1) as f64, t.get(x, y, 2) as f64];
-            let b = [nv[1] * tv[2] - nv[2] * tv[1], nv[2] * tv[0] - nv[0] * tv[2], nv[0] * tv[1] - nv[1] * tv[0]];
-            frames.push(nearest_rotation(&[[tv[0], b[0], nv[0]], [tv[1], b[1], nv[1]], [tv[2], b[2], nv[2]]]));
-        }
-    }
+    let frames = truth_rotations(&out.truth.normals, &out.truth.tangents);
     // Fraction of zero samples per texel (shadowed or below the local horizon).
     let dark: Vec<f64> = (0..out.btf.texels())
         .map(|j| {
@@ -235,7 +226,7 @@ fn frames_of_the_synthetic_height_field_btf() {
     for r in [1, 2, 4] {
         let before = rmse(&rank_r(&btf, r), &btf);
         let aligned = reparameterize(&btf, &frames).unwrap();
-        let after = rmse(&restore(&rank_r(&aligned, r), &frames).unwrap(), &btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), &frames, btf.views(), btf.lights()).unwrap(), &btf);
         eprintln!("rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower)", 100.0 * (1.0 - after / before));
     }
     let (mn, mt) = (median(ne), median(te));
@@ -325,6 +316,10 @@ fn diag_params() -> AlignParams {
 /// (box-resampled to `w x w` texels), with the anisotropic lobe of the
 /// synthetic test, shadows and parallax.
 fn gravel_case(w: usize) -> Btf {
+    gravel_case_with_truth(w).0
+}
+
+fn gravel_case_with_truth(w: usize) -> (Btf, Vec<Mat3>) {
     use crate::synth::{resample, synthesize, Brdf, SynthInputs, SynthParams};
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/data/gravel.png");
     let img = image::open(path).expect("examples/data/gravel.png").to_luma8();
@@ -334,25 +329,41 @@ fn gravel_case(w: usize) -> Btf {
     let brdf = Brdf::AshikhminShirley { diffuse: [0.3; 3], specular: [0.4; 3], nu: 6.0, nv: 48.0 };
     let mut params = SynthParams::new(w, w, brdf);
     params.flat = false;
-    params.depth = 1.5;
+    params.depth = std::env::var("DIAG_DEPTH").ok().and_then(|x| x.parse().ok()).unwrap_or(1.5);
     let s = Sampling::rings(5, 75.0);
-    synthesize(&SynthInputs { height: &height, tangents: None, albedo: None }, &s, &s, &params).unwrap().btf
+    let out = synthesize(&SynthInputs { height: &height, tangents: None, albedo: None }, &s, &s, &params).unwrap();
+    let frames = truth_rotations(&out.truth.normals, &out.truth.tangents);
+    (out.btf, frames)
+}
+
+/// Rotations `(t, n x t, n)` of the synthesized truth maps.
+fn truth_rotations(n: &crate::Image, t: &crate::Image) -> Vec<Mat3> {
+    let mut frames = Vec::new();
+    for y in 0..n.height() {
+        for x in 0..n.width() {
+            let nv = [n.get(x, y, 0) as f64, n.get(x, y, 1) as f64, n.get(x, y, 2) as f64];
+            let tv = [t.get(x, y, 0) as f64, t.get(x, y, 1) as f64, t.get(x, y, 2) as f64];
+            let b = [nv[1] * tv[2] - nv[2] * tv[1], nv[2] * tv[0] - nv[0] * tv[2], nv[0] * tv[1] - nv[1] * tv[0]];
+            frames.push(nearest_rotation(&[[tv[0], b[0], nv[0]], [tv[1], b[1], nv[1]], [tv[2], b[2], nv[2]]]));
+        }
+    }
+    frames
 }
 
 /// Compression at equal rank before and after alignment, measured in the
 /// original parameterization, with the estimated frames and with the true
 /// ones, and the error of the reparameterization round trip alone.
 fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Frames>) {
-    let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames).unwrap(), btf);
+    let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames, btf.views(), btf.lights()).unwrap(), btf);
     eprintln!("{label}: round trip reparameterize -> restore alone: RMSE {trip:.5}");
     let aligned = reparameterize(btf, frames).unwrap();
     let oracle = truth.map(|t| (t, reparameterize(btf, t).unwrap()));
     for r in [1, 2, 4, 8] {
         let before = rmse(&rank_r(btf, r), btf);
-        let after = rmse(&restore(&rank_r(&aligned, r), frames).unwrap(), btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), frames, btf.views(), btf.lights()).unwrap(), btf);
         let o = oracle
             .as_ref()
-            .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t).unwrap(), btf)))
+            .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t, btf.views(), btf.lights()).unwrap(), btf)))
             .unwrap_or_default();
         eprintln!(
             "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}",
@@ -425,4 +436,28 @@ fn diag_polish_at_truth() {
             rotation_angle(&mat_mul(&transpose(&tg), &from_truth.rotation)).to_degrees()
         );
     }
+}
+
+#[test]
+#[ignore = "diagnostic: dumps the compression cases to $DIAG_DUMP for prototyping"]
+fn diag_dump_compression_cases() {
+    let dir = std::path::PathBuf::from(std::env::var("DIAG_DUMP").unwrap_or("/tmp/aligndump".into()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let put = |name: &str, v: &[f64]| {
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        std::fs::write(dir.join(name), bytes).unwrap();
+    };
+    let (btf, truth, _) = synth_case();
+    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
+    let (g, gtruth) = gravel_case_with_truth(12);
+    let (gframes, _) = align_btf(&g, &diag_params()).unwrap();
+    put("gravel_truth.f64", &gtruth.iter().flat_map(|r| r.concat()).collect::<Vec<_>>());
+    for (label, b, f) in [("synth", &btf, &frames), ("gravel", &g, &gframes)] {
+        put(&format!("{label}_btf.f64"), &b.data().iter().map(|&x| x as f64).collect::<Vec<_>>());
+        let rot: Vec<f64> = (0..f.texels()).flat_map(|j| f.rotation(j).concat()).collect();
+        put(&format!("{label}_frames.f64"), &rot);
+        put(&format!("{label}_dirs.f64"), &b.views().vectors().concat());
+        eprintln!("{label}: {} x {} texels, {} channels, {} dirs", b.width(), b.height(), b.channels(), b.views().len());
+    }
+    put("synth_truth.f64", &truth.iter().flat_map(|r| r.concat()).collect::<Vec<_>>());
 }

@@ -5,10 +5,12 @@
 mod dense;
 mod half;
 mod sampling;
+mod triangulation;
 
 pub use dense::{Btf, DEFAULT_MEMORY_BUDGET};
 pub use half::{HalfBtf, HalfError};
 pub use sampling::{Direction, Sampling};
+pub use triangulation::{Triangulation, Weights};
 
 /// Anything that can produce BTF samples: a dense [`Btf`] or a compressed one.
 /// Decoded values are in the output colour space (colour models undone).
@@ -26,7 +28,7 @@ pub trait BtfSource: Send + Sync {
 }
 
 /// Problems with BTF shapes and contents.
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum BtfError {
     #[error("a BTF of {} would exceed the memory budget of {}", human_bytes(*needed), human_bytes(*budget))]
     OverBudget { needed: u64, budget: u64 },
