@@ -1,10 +1,16 @@
-//! Nodes `Height` (photometric stereo, integration, derived features) and
-//! `Align` (data-driven local frames, dissertation ch. 5).
+//! Nodes `Height` (photometric stereo, integration, derived features),
+//! `Align` (data-driven local frames, dissertation ch. 5) and `Unalign`
+//! (an aligned BTF, or its factorization, back in the measured directions).
 
-use crate::align::{align_btf, reparameterize, AlignParams};
+use super::analogy::NoParams;
+use super::common::{source, BTF_TYPES};
+use crate::align::{align_btf, reparameterize, restore, AlignParams, Frames};
+use crate::btf::DEFAULT_MEMORY_BUDGET;
+use crate::factorize::dense_errors;
 use crate::height::{height_features, HeightParams};
 use crate::Btf;
 use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port};
+use std::time::Instant;
 
 pub struct Height;
 
@@ -39,13 +45,19 @@ pub struct Align;
 impl Node for Align {
     const KIND: &'static str = "Align";
     // 2: sample-domain polishing pass, 3 LM iterations by default (frames change).
-    const VERSION: u32 = 2;
+    // 3: the aligned BTF is the inverse of an interpolating decode, on the
+    //    samplings with one more ring (`local_sampling`).
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Per-texel local frames by spherical correlation, and the BTF reparameterized into them";
     const INPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "a dense BTF")];
     const OUTPUTS: &'static [Port] = &[
         Port::new("frames", &["Frames"], "per-texel rotations"),
-        Port::new("aligned", &["Btf"], "the BTF resampled into the local frames"),
-        Port::new("metrics", &["Metrics"], "mean correlation, iterations, clusters"),
+        Port::new(
+            "aligned",
+            &["Btf"],
+            "the BTF in the local frames, on its samplings plus one ring (for Factorize, then Unalign)",
+        ),
+        Port::new("metrics", &["Metrics"], "mean correlation, iterations, clusters, frames and reparameterize seconds"),
     ];
     type Params = AlignParams;
 
@@ -55,15 +67,54 @@ impl Node for Align {
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
         let btf = ctx.input::<Btf>("btf")?;
+        let started = Instant::now();
         let (frames, a) = align_btf(btf, p)?;
+        let frames_seconds = started.elapsed().as_secs_f64();
         let aligned = reparameterize(btf, &frames)?;
         let mut m = Metrics::new();
+        m.set("frames_seconds", frames_seconds);
+        m.set("reparameterize_seconds", started.elapsed().as_secs_f64() - frames_seconds);
         let n = a.correlations.len().max(1) as f64;
         m.set("mean_correlation", a.correlations.iter().sum::<f64>() / n);
         m.set("iterations", a.history.iter().map(Vec::len).max().unwrap_or(0) as f64);
         m.set("clusters", a.references.len() as f64);
         ctx.output("frames", frames);
         ctx.output("aligned", aligned);
+        ctx.output("metrics", m);
+        Ok(())
+    }
+}
+
+pub struct Unalign;
+
+impl Node for Unalign {
+    const KIND: &'static str = "Unalign";
+    const VERSION: u32 = 1;
+    const DOC: &'static str =
+        "An aligned BTF or its factorization read back in the measured directions through the frames";
+    const INPUTS: &'static [Port] = &[
+        Port::new("btf", BTF_TYPES, "Align's aligned BTF, or a factorization of it"),
+        Port::new("frames", &["Frames"], "Align's frames"),
+        Port::new("reference", &["Btf"], "the BTF that was aligned: adds the errors against it").optional(),
+    ];
+    const OUTPUTS: &'static [Port] = &[
+        Port::new("btf", &["Btf"], "the BTF in the measured directions"),
+        Port::new("metrics", &["Metrics"], "restore_seconds; with a reference rmse, rms_error, psnr_db"),
+    ];
+    type Params = NoParams;
+
+    fn run(_: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let started = Instant::now();
+        let aligned = Btf::from_source(source(ctx, "btf")?, DEFAULT_MEMORY_BUDGET)?;
+        let out = restore(&aligned, ctx.input::<Frames>("frames")?)?;
+        drop(aligned);
+        let mut m = Metrics::new();
+        m.set("restore_seconds", started.elapsed().as_secs_f64());
+        if let Some(r) = ctx.input_opt::<Btf>("reference")? {
+            let (rmse, rms, psnr) = dense_errors(r, &out)?;
+            m.set("rmse", rmse).set("rms_error", rms).set("psnr_db", psnr);
+        }
+        ctx.output("btf", out);
         ctx.output("metrics", m);
         Ok(())
     }

@@ -41,6 +41,7 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register::<io::SaveBtf>();
     reg.register::<features::Height>();
     reg.register::<features::Align>();
+    reg.register::<features::Unalign>();
     reg.register::<experiment::Report>();
     reg.register::<experiment::Assert>();
     reg.register::<crack::Crack>();

@@ -32,7 +32,7 @@ pub mod window;
 
 pub use correlate::{ShFactors, So3Grid};
 pub use frames::Frames;
-pub use reparam::{reparameterize, restore};
+pub use reparam::{local_sampling, original_sampling, reparameterize, restore};
 pub use window::{SampleWindow, SampledFactors};
 
 use crate::rng::Rng;
@@ -131,8 +131,10 @@ pub enum AlignError {
     TooManyClusters { clusters: usize, texels: usize },
     #[error("the aligned BTF: {0}")]
     Btf(#[from] crate::BtfError),
-    #[error("the aligned BTF has {got} view/light directions, restoring needs the local sampling of the target's {expected}")]
-    LocalSampling { expected: usize, got: usize },
+    #[error(
+        "a sampling of {got} directions is not the local sampling of an aligned BTF (its directions and one more ring)"
+    )]
+    LocalSampling { got: usize },
 }
 
 impl AlignParams {

@@ -44,13 +44,22 @@ pub fn local_sampling(s: &Sampling) -> Sampling {
     let outer: Vec<&Direction> = dirs.iter().filter(|d| d.theta_deg > tmax - 0.5).collect();
     let inner = dirs.iter().map(|d| d.theta_deg).filter(|&t| t <= tmax - 0.5).fold(f64::NEG_INFINITY, f64::max);
     let spacing = if inner.is_finite() { tmax - inner } else { tmax.max(15.0) };
-    let theta = (tmax + spacing).min(105.0);
+    let theta = (tmax + spacing).min(105.0f64.max(tmax + 1.0));
     let scale = if tmax < 1.0 { 0.0 } else { theta.to_radians().sin() / tmax.to_radians().sin() };
     let count = ((outer.len() as f64 * scale).round() as usize).clamp(6, 720);
     let offset = outer.first().map_or(0.0, |d| d.phi_deg);
     let mut out = dirs.to_vec();
     out.extend((0..count).map(|k| Direction::new(theta, offset + k as f64 * 360.0 / count as f64)));
     Sampling::custom(&format!("{}+ring", s.name), out)
+}
+
+/// The sampling a [`local_sampling`] was made from: its outermost ring removed.
+pub fn original_sampling(local: &Sampling) -> Option<Sampling> {
+    let tmax = local.directions().iter().map(|d| d.theta_deg).fold(f64::NEG_INFINITY, f64::max);
+    let dirs: Vec<Direction> = local.directions().iter().copied().filter(|d| d.theta_deg < tmax - 1e-9).collect();
+    let name = local.name.strip_suffix("+ring").unwrap_or(&local.name);
+    let s = Sampling::custom(name, dirs);
+    (!s.is_empty() && local_sampling(&s).directions() == local.directions()).then_some(s)
 }
 
 fn check(width: usize, height: usize, frames: &Frames) -> Result<(), AlignError> {
@@ -90,6 +99,16 @@ fn assemble(per: Vec<Vec<f32>>, texels: usize, channels: usize, a: usize) -> Vec
     data
 }
 
+/// Eigenvalues and eigenvectors of `q^T q` (faer's solver: nalgebra's
+/// returned NaN on some of these Gram matrices).
+fn gram_eigen(q: &DMatrix<f64>) -> Option<(Vec<f64>, DMatrix<f64>)> {
+    let g = q.transpose() * q;
+    let n = g.nrows();
+    let (vals, vecs) = crate::linalg::sym_eigen(faer::Mat::from_fn(n, n, |i, k| g[(i, k)]).as_ref()).ok()?;
+    let vecs = DMatrix::from_fn(n, n, |i, k| vecs[(i, k)]);
+    (vals.iter().chain(vecs.iter()).all(|x| x.is_finite())).then_some((vals, vecs))
+}
+
 fn matrix(src: &[f32], rows: usize, cols: usize) -> DMatrix<f64> {
     DMatrix::from_fn(rows, cols, |v, l| src[v * cols + l] as f64)
 }
@@ -107,10 +126,14 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
     check(btf.width(), btf.height(), frames)?;
     let (views, lights) = (btf.views(), btf.lights());
     let (lv, ll) = (local_sampling(views), local_sampling(lights));
-    let (to, from) = ((Triangulation::new(views), Triangulation::new(lights)), (Triangulation::new(&lv), Triangulation::new(&ll)));
+    let (to, from) =
+        ((Triangulation::new(views), Triangulation::new(lights)), (Triangulation::new(&lv), Triangulation::new(&ll)));
     let (nv, nl, mv, ml) = (views.len(), lights.len(), lv.len(), ll.len());
     let (channels, texels) = (btf.channels(), btf.texels());
-    Btf::zeros(1, 1, 1, lv.clone(), ll.clone(), DEFAULT_MEMORY_BUDGET / texels.max(1) as u64 / channels as u64)?;
+    let needed = Btf::bytes_needed(btf.width(), btf.height(), mv, ml, channels);
+    if needed > DEFAULT_MEMORY_BUDGET {
+        return Err(crate::BtfError::OverBudget { needed, budget: DEFAULT_MEMORY_BUDGET }.into());
+    }
     let per: Vec<Vec<f32>> = (0..texels)
         .into_par_iter()
         .map(|j| {
@@ -118,19 +141,27 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
             let rt = transpose(&r);
             let (qv, ql) = (interp_matrix(&from.0, views, &rt), interp_matrix(&from.1, lights, &rt));
             let (pv, pl) = (interp_matrix(&to.0, &lv, &r), interp_matrix(&to.1, &ll, &r));
-            let ev = (qv.transpose() * &qv).symmetric_eigen();
-            let el = (ql.transpose() * &ql).symmetric_eigen();
             let mut out = vec![0.0f32; channels * mv * ml];
+            let (Some(ev), Some(el)) = (gram_eigen(&qv), gram_eigen(&ql)) else {
+                // No convergence: this texel keeps the direct resampling.
+                for c in 0..channels {
+                    let a = &pv * matrix(btf.reflectance(c, j), nv, nl) * pl.transpose();
+                    for (o, x) in out[c * mv * ml..(c + 1) * mv * ml].iter_mut().zip(a.transpose().iter()) {
+                        *o = *x as f32;
+                    }
+                }
+                return out;
+            };
             for c in 0..channels {
                 let b = matrix(btf.reflectance(c, j), nv, nl);
                 let rhs = qv.transpose() * &b * &ql + (&pv * &b * pl.transpose()) * lambda;
-                let mut cm = ev.eigenvectors.transpose() * rhs * &el.eigenvectors;
+                let mut cm = ev.1.transpose() * rhs * &el.1;
                 for v in 0..mv {
                     for l in 0..ml {
-                        cm[(v, l)] /= ev.eigenvalues[v].max(0.0) * el.eigenvalues[l].max(0.0) + lambda;
+                        cm[(v, l)] /= ev.0[v].max(0.0) * el.0[l].max(0.0) + lambda;
                     }
                 }
-                let a = &ev.eigenvectors * cm * el.eigenvectors.transpose();
+                let a = &ev.1 * cm * el.1.transpose();
                 for v in 0..mv {
                     for l in 0..ml {
                         out[c * mv * ml + v * ml + l] = a[(v, l)] as f32;
@@ -146,14 +177,11 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
 
 /// Inverse of [`reparameterize`]: the aligned BTF (or a decoded
 /// factorization of it) read at `R_x^T w` for every direction `w` of the
-/// original `views` and `lights`.
-pub fn restore(aligned: &Btf, frames: &Frames, views: &Sampling, lights: &Sampling) -> Result<Btf, AlignError> {
+/// original samplings (the aligned ones without their extra ring).
+pub fn restore(aligned: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
     check(aligned.width(), aligned.height(), frames)?;
-    for (s, got) in [(views, aligned.views()), (lights, aligned.lights())] {
-        if local_sampling(s).directions() != got.directions() {
-            return Err(AlignError::LocalSampling { expected: s.len(), got: got.len() });
-        }
-    }
+    let original = |s: &Sampling| original_sampling(s).ok_or(AlignError::LocalSampling { got: s.len() });
+    let (views, lights) = (&original(aligned.views())?, &original(aligned.lights())?);
     let (from_v, from_l) = (Triangulation::new(aligned.views()), Triangulation::new(aligned.lights()));
     let (mv, ml) = (aligned.views().len(), aligned.lights().len());
     let (nv, nl) = (views.len(), lights.len());
@@ -205,7 +233,12 @@ mod tests {
         let extra = &l.directions()[81..];
         assert_eq!(extra.len(), 25, "24 azimuths at 75 degrees, scaled by sin 90 / sin 75");
         assert!(extra.iter().all(|d| (d.theta_deg - 90.0).abs() < 1e-9));
-        assert_eq!(local_sampling(&Sampling::custom("one", vec![Direction::new(0.0, 0.0)])).len(), 7);
+        let one = Sampling::custom("one", vec![Direction::new(0.0, 0.0)]);
+        assert_eq!(local_sampling(&one).len(), 7);
+        for s in [s, one, Sampling::rings(5, 75.0), Sampling::dome151()] {
+            assert_eq!(original_sampling(&local_sampling(&s)).unwrap(), s);
+        }
+        assert!(original_sampling(&Sampling::bonn81()).is_none(), "not a local sampling");
     }
 
     #[test]
@@ -221,9 +254,9 @@ mod tests {
                 assert!((a.get(1, 2, 0, v, l) - b.get(1, 2, 0, v, l)).abs() < 1e-5);
             }
         }
-        assert!(rms(&restore(&a, &f, &s, &s).unwrap(), &b) < 1e-6);
+        assert!(rms(&restore(&a, &f).unwrap(), &b) < 1e-6);
         assert!(matches!(reparameterize(&b, &Frames::identity(3, 1)), Err(AlignError::FrameShape { .. })));
-        assert!(matches!(restore(&b, &f, &s, &s), Err(AlignError::LocalSampling { .. })));
+        assert!(matches!(restore(&b, &f), Err(AlignError::LocalSampling { .. })));
     }
 
     #[test]
@@ -242,7 +275,7 @@ mod tests {
                 assert!((a.get(0, 0, 1, v, l) - b.get(0, 0, 1, rv, rl)).abs() < 1e-5);
             }
         }
-        assert!(rms(&restore(&a, &f, &s, &s).unwrap(), &b) < 1e-5);
+        assert!(rms(&restore(&a, &f).unwrap(), &b) < 1e-5);
     }
 
     #[test]
@@ -253,13 +286,17 @@ mod tests {
         // directions through interpolation, so its RMS does not grow.
         let s = Sampling::rings(3, 60.0);
         let b = patterned(&s, 3);
-        let rots = [euler_zyz(0.4, 3f64.to_radians(), -0.2), euler_zyz(2.0, 7f64.to_radians(), 0.5), euler_zyz(-1.0, 12f64.to_radians(), 0.0)];
+        let rots = [
+            euler_zyz(0.4, 3f64.to_radians(), -0.2),
+            euler_zyz(2.0, 7f64.to_radians(), 0.5),
+            euler_zyz(-1.0, 12f64.to_radians(), 0.0),
+        ];
         let f = Frames::from_rotations(3, 1, &rots);
-        let trip = |lambda| rms(&restore(&reparameterize_regularized(&b, &f, lambda).unwrap(), &f, &s, &s).unwrap(), &b);
+        let trip = |lambda| rms(&restore(&reparameterize_regularized(&b, &f, lambda).unwrap(), &f).unwrap(), &b);
         let (finer, fine, default) = (trip(1e-4), trip(1e-3), trip(REPARAM_LAMBDA));
         assert!(finer < 0.5 * fine && fine < 0.5 * default && default < 0.1, "{finer} {fine} {default}");
         let mut a = reparameterize(&b, &f).unwrap();
-        let clean = restore(&a, &f, &s, &s).unwrap();
+        let clean = restore(&a, &f).unwrap();
         let mut noise = 0.0f64;
         for (i, x) in a.data_mut().iter_mut().enumerate() {
             let e = 0.1 * ((i * 7919 % 1000) as f32 / 500.0 - 1.0);
@@ -267,7 +304,7 @@ mod tests {
             noise += (e as f64).powi(2);
         }
         let noise = (noise / a.data().len() as f64).sqrt();
-        let through = rms(&restore(&a, &f, &s, &s).unwrap(), &clean);
+        let through = rms(&restore(&a, &f).unwrap(), &clean);
         assert!(through <= noise, "{through} > {noise}");
     }
 }

@@ -119,7 +119,7 @@ fn frames_of_a_rotated_anisotropic_brdf_are_recovered() {
     let aligned = reparameterize(&btf, &frames).unwrap();
     for r in [1, 2, 4] {
         let before = rmse(&rank_r(&btf, r), &btf);
-        let after = rmse(&restore(&rank_r(&aligned, r), &frames, btf.views(), btf.lights()).unwrap(), &btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), &frames).unwrap(), &btf);
         eprintln!(
             "rank {r}: RMSE before {before:.5}, after alignment {after:.5} ({:.1}% lower)",
             100.0 * (1.0 - after / before)
@@ -226,7 +226,7 @@ fn frames_of_the_synthetic_height_field_btf() {
     for r in [1, 2, 4] {
         let before = rmse(&rank_r(&btf, r), &btf);
         let aligned = reparameterize(&btf, &frames).unwrap();
-        let after = rmse(&restore(&rank_r(&aligned, r), &frames, btf.views(), btf.lights()).unwrap(), &btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), &frames).unwrap(), &btf);
         eprintln!("rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower)", 100.0 * (1.0 - after / before));
     }
     let (mn, mt) = (median(ne), median(te));
@@ -315,10 +315,6 @@ fn diag_params() -> AlignParams {
 /// A rough BTF from the shipped gravel photograph used as a height map
 /// (box-resampled to `w x w` texels), with the anisotropic lobe of the
 /// synthetic test, shadows and parallax.
-fn gravel_case(w: usize) -> Btf {
-    gravel_case_with_truth(w).0
-}
-
 fn gravel_case_with_truth(w: usize) -> (Btf, Vec<Mat3>) {
     use crate::synth::{resample, synthesize, Brdf, SynthInputs, SynthParams};
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/data/gravel.png");
@@ -354,16 +350,16 @@ fn truth_rotations(n: &crate::Image, t: &crate::Image) -> Vec<Mat3> {
 /// original parameterization, with the estimated frames and with the true
 /// ones, and the error of the reparameterization round trip alone.
 fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Frames>) {
-    let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames, btf.views(), btf.lights()).unwrap(), btf);
+    let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames).unwrap(), btf);
     eprintln!("{label}: round trip reparameterize -> restore alone: RMSE {trip:.5}");
     let aligned = reparameterize(btf, frames).unwrap();
     let oracle = truth.map(|t| (t, reparameterize(btf, t).unwrap()));
     for r in [1, 2, 4, 8] {
         let before = rmse(&rank_r(btf, r), btf);
-        let after = rmse(&restore(&rank_r(&aligned, r), frames, btf.views(), btf.lights()).unwrap(), btf);
+        let after = rmse(&restore(&rank_r(&aligned, r), frames).unwrap(), btf);
         let o = oracle
             .as_ref()
-            .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t, btf.views(), btf.lights()).unwrap(), btf)))
+            .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t).unwrap(), btf)))
             .unwrap_or_default();
         eprintln!(
             "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}",
@@ -379,9 +375,10 @@ fn compression_gain_at_equal_rank() {
     let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
     let t = Frames::from_rotations(btf.width(), btf.height(), &truth);
     compression_table("synthetic", &btf, &frames, Some(&t));
-    let g = gravel_case(12);
+    let (g, gtruth) = gravel_case_with_truth(12);
     let (frames, _) = align_btf(&g, &diag_params()).unwrap();
-    compression_table("gravel", &g, &frames, None);
+    let t = Frames::from_rotations(g.width(), g.height(), &gtruth);
+    compression_table("gravel", &g, &frames, Some(&t));
 }
 
 #[test]
@@ -457,7 +454,13 @@ fn diag_dump_compression_cases() {
         let rot: Vec<f64> = (0..f.texels()).flat_map(|j| f.rotation(j).concat()).collect();
         put(&format!("{label}_frames.f64"), &rot);
         put(&format!("{label}_dirs.f64"), &b.views().vectors().concat());
-        eprintln!("{label}: {} x {} texels, {} channels, {} dirs", b.width(), b.height(), b.channels(), b.views().len());
+        eprintln!(
+            "{label}: {} x {} texels, {} channels, {} dirs",
+            b.width(),
+            b.height(),
+            b.channels(),
+            b.views().len()
+        );
     }
     put("synth_truth.f64", &truth.iter().flat_map(|r| r.concat()).collect::<Vec<_>>());
 }

@@ -28,6 +28,27 @@ impl Btf {
     }
 
     /// A zero BTF, refusing shapes whose storage exceeds `budget_bytes`.
+    /// Every sample of `src` (a compressed BTF, say), refusing it if it
+    /// exceeds `budget_bytes`.
+    pub fn from_source(src: &dyn super::BtfSource, budget_bytes: u64) -> Result<Self, BtfError> {
+        let (w, h, c) = (src.width(), src.height(), src.channels());
+        let (nv, nl) = (src.views().len(), src.lights().len());
+        let mut out = Self::zeros(w, h, c, src.views().clone(), src.lights().clone(), budget_bytes)?;
+        let texels = w * h;
+        let mut image = vec![0f32; texels * c];
+        for v in 0..nv {
+            for l in 0..nl {
+                src.decode_image(v, l, &mut image);
+                for (j, px) in image.chunks_exact(c).enumerate() {
+                    for (ch, &x) in px.iter().enumerate() {
+                        out.data[(ch * texels + j) * nv * nl + v * nl + l] = x;
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
     pub fn zeros(
         width: usize,
         height: usize,

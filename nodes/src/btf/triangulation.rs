@@ -63,7 +63,14 @@ impl Triangulation {
     pub fn new(s: &Sampling) -> Self {
         let vectors = s.vectors().to_vec();
         let projected: Vec<Option<[f64; 2]>> = vectors.iter().map(|&v| stereo(v)).collect();
-        let mut out = Self { sampling: s.clone(), vectors, triangles: Vec::new(), boundary: Vec::new(), extent: 1.0, cells: Vec::new() };
+        let mut out = Self {
+            sampling: s.clone(),
+            vectors,
+            triangles: Vec::new(),
+            boundary: Vec::new(),
+            extent: 1.0,
+            cells: Vec::new(),
+        };
         if projected.iter().any(Option::is_none) || out.vectors.len() < 3 {
             return out;
         }
@@ -93,8 +100,14 @@ impl Triangulation {
                 pts.push(normalize([a[0] + b[0], a[1] + b[1], a[2] + b[2]]));
             }
             let p: Vec<[f64; 2]> = pts.iter().filter_map(|&q| stereo(q)).collect();
-            let lo = [p.iter().map(|q| q[0]).fold(f64::INFINITY, f64::min), p.iter().map(|q| q[1]).fold(f64::INFINITY, f64::min)];
-            let hi = [p.iter().map(|q| q[0]).fold(f64::NEG_INFINITY, f64::max), p.iter().map(|q| q[1]).fold(f64::NEG_INFINITY, f64::max)];
+            let lo = [
+                p.iter().map(|q| q[0]).fold(f64::INFINITY, f64::min),
+                p.iter().map(|q| q[1]).fold(f64::INFINITY, f64::min),
+            ];
+            let hi = [
+                p.iter().map(|q| q[0]).fold(f64::NEG_INFINITY, f64::max),
+                p.iter().map(|q| q[1]).fold(f64::NEG_INFINITY, f64::max),
+            ];
             let (x0, y0) = (out.cell_of(lo[0]), out.cell_of(lo[1]));
             let (x1, y1) = (out.cell_of(hi[0]), out.cell_of(hi[1]));
             for y in y0..=y1 {

@@ -54,6 +54,35 @@ pub fn rmse(original: &Btf, f: &Factorized) -> (f64, f64) {
     (per / (n * ch) as f64, (total / (n * ch * m) as f64).sqrt())
 }
 
+/// RMSE (dissertation definition), plain RMS error and PSNR (peak = largest
+/// |sample| of `original`) of a dense BTF against another of the same shape.
+pub fn dense_errors(original: &Btf, other: &Btf) -> Result<(f64, f64, f64), crate::BtfError> {
+    let m = original.angular();
+    if (other.width(), other.height(), other.channels(), other.angular())
+        != (original.width(), original.height(), original.channels(), m)
+    {
+        return Err(crate::BtfError::DataLength { expected: original.data().len(), got: other.data().len() });
+    }
+    let sq: Vec<f64> = original
+        .data()
+        .par_chunks(m)
+        .zip(other.data().par_chunks(m))
+        .map(|(a, b)| a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum())
+        .collect();
+    let rmse = sq.iter().map(|s| (s / m as f64).sqrt()).sum::<f64>() / sq.len().max(1) as f64;
+    let rms = (sq.iter().sum::<f64>() / original.data().len().max(1) as f64).sqrt();
+    let peak = original.data().iter().fold(0f32, |a, x| a.max(x.abs())) as f64;
+    Ok((rmse, rms, psnr(peak, rms)))
+}
+
+fn psnr(peak: f64, rms: f64) -> f64 {
+    if rms > 0.0 && peak > 0.0 {
+        20.0 * (peak / rms).log10()
+    } else {
+        f64::INFINITY
+    }
+}
+
 /// All figures of a factorization: `rmse`, `rms_error`, `psnr_db`
 /// (peak = largest |sample|), `stored_bytes`, `raw_half_bytes`,
 /// `compression_ratio`, `fit_seconds`, `decode_ns_per_element`,
@@ -65,7 +94,7 @@ pub fn evaluate(original: &Btf, f: &Factorized, fit_seconds: f64, opts: &EvalOpt
     let mut out = Metrics::new();
     out.set("rmse", e);
     out.set("rms_error", rms);
-    out.set("psnr_db", if rms > 0.0 && peak > 0.0 { 20.0 * (peak / rms).log10() } else { f64::INFINITY });
+    out.set("psnr_db", psnr(peak, rms));
     out.set("stored_bytes", f.stored_bytes() as f64);
     out.set("raw_half_bytes", f.raw_half_bytes() as f64);
     out.set("compression_ratio", f.raw_half_bytes() as f64 / f.stored_bytes() as f64);

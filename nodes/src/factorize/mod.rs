@@ -20,7 +20,7 @@ pub mod stream;
 mod tensor;
 
 pub use factorized::{local_indices, to_half, Block, ChannelBlocks, ChannelTucker, DfmfChannel, Factorized, Repr};
-pub use metrics::{evaluate, rmse, EvalOptions};
+pub use metrics::{dense_errors, evaluate, rmse, EvalOptions};
 pub use tensor::{Arrangement, TUCKER_TOL};
 
 use crate::decorrelate::{ColourTransform, Decorrelated};
