@@ -170,3 +170,41 @@ fn compare_compression_writes_identical_exact_artefacts_with_one_and_two_threads
         assert!(rmse.windows(2).all(|w| w[1] < w[0]), "{material}: {rmse:?}");
     }
 }
+
+/// `graphs/align-compression.ron` at 8 x 8 texels and 37 x 37 directions,
+/// plus the reparameterization round trip without compression.
+#[test]
+fn align_compression_maps_back_to_the_measured_directions_identically_on_one_and_two_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(repo().join("graphs/align-compression.ron")).unwrap();
+    let small = text
+        .replace("width: 16", "width: 8")
+        .replace("height: 16", "height: 8")
+        .replace("Bonn81", "Rings(rings: 3, max_theta_deg: 75.0)")
+        .replace("samples: 20000, images: 4", "samples: 500, images: 1")
+        .replace("../examples/data/", &format!("{}/examples/data/", repo().display()))
+        .replace(
+            r#""report": Report("#,
+            r#""trip": Unalign(btf: "align.aligned", frames: "align.frames", reference: "plastic.btf"),
+        "report": Report("#,
+        )
+        .replace(r#"outputs: ["report"]"#, r#"outputs: ["report", "trip.metrics"]"#);
+    let recipe = dir.path().join("align-compression.ron");
+    std::fs::write(&recipe, small).unwrap();
+    let graph = engine().load(&recipe).unwrap_or_else(|errs| panic!("{errs}"));
+    let mut tables = Vec::new();
+    for threads in [1, 2] {
+        let out = dir.path().join(format!("out{threads}"));
+        let r = engine().run(&graph, &RunOptions { threads: Some(threads), ..RunOptions::new(&out) }).unwrap();
+        assert!(!r.failed(), "{:?}", r.nodes.iter().filter_map(|n| n.error.as_ref()).collect::<Vec<_>>());
+        let m = |node: &str, k: &str| r.node(node).unwrap().metrics.as_ref().unwrap()[k];
+        let trip = m("trip", "rms_error");
+        let rank1 = m("measured/fit[rank=1]", "rms_error");
+        eprintln!("round trip {trip}, rank 1 before alignment {rank1}");
+        assert!(trip < 0.2 * rank1, "round trip {trip} against rank-1 error {rank1}");
+        tables.push(std::fs::read(out.join("align-compression.csv")).unwrap());
+    }
+    assert!(tables[0] == tables[1], "the exact table differs between 1 and 2 threads");
+    let csv = String::from_utf8(tables.pop().unwrap()).unwrap();
+    assert_eq!(csv.lines().filter(|l| l.starts_with("aligned/back")).count(), 4, "{csv}");
+}
