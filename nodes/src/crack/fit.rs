@@ -1,17 +1,26 @@
 //! Fitting a crack pattern to a height map (§9.2.4): detect the cracks by a
-//! marker-based watershed (priority flood from the plateaus), take the
-//! medial axis of each cell (ridge of the distance to its border) and reduce
-//! its core to a polyline site, then estimate the crack width and depth
-//! factor by least squares against the input, and the shape statistics
-//! (length, orientation, regularity) from the recovered sites.
+//! marker-based watershed (priority flood from the height maxima of enough
+//! dynamics), take the medial axis of each cell (ridge of the distance to
+//! its border) and reduce its core to a polyline site, estimate the crack
+//! width and depth factor by least squares against the input, then merge
+//! cells by synthesis and take the shape statistics (length, orientation,
+//! regularity) from the recovered sites.
+//!
+//! Why merging: long polylines cross their neighbours, and the Voronoi cell
+//! of a polyline crossed by another is two opposite wedges that meet only at
+//! the crossing, parted by real cracks of the crossing site. The watershed
+//! sees every wedge as a cell (at length 2 of the spacing, 23 of 60 cells
+//! split in 2 or 3, all at crossings or near-touching polylines), so no
+//! height-based segmentation alone recovers the sites. Pairs of nearby cells
+//! are merged into one polyline where re-rendering lowers the local error.
 
 use super::edt::{edt, NONE};
-use super::render::gaussian_blur;
+use super::render::{gaussian_blur, render_spaced, Domain};
 use super::{render, CrackError, CrackParams, CrackPattern, ScaleParams, Site};
 use crate::Image;
 use serde::{Deserialize, Serialize};
 use std::cmp::Reverse;
-use std::collections::{BinaryHeap, VecDeque};
+use std::collections::BinaryHeap;
 
 /// Parameters of the fit (RON: `FitParams(tileable: true, segments: 3)`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -23,12 +32,12 @@ pub struct FitParams {
     pub segments: usize,
     /// Gaussian pre-smoothing sigma before segmentation, texels. Default 0.7; `[0, 16]`.
     pub smooth: f64,
-    /// Watershed markers are the connected texels within this fraction of the
-    /// height range below the plateau level. Default 0.25; `(0, 1)`.
-    pub marker_level: f64,
-    /// Marker components smaller than this many texels are dropped (their
-    /// texels are flooded by neighbours). Default 6; `1..`.
-    pub min_cell_area: usize,
+    /// Watershed markers are the maxima of the smoothed height whose dynamics
+    /// (the drop on the way to a higher maximum) is at least this fraction of
+    /// the height range. Default 0.12; `(0, 1)`.
+    pub dynamics: f64,
+    /// Rounds of merging cells by synthesis; 0 keeps one site per cell. Default 8; `0..=64`.
+    pub merge_rounds: usize,
     /// Medial-axis texels kept for the site are those whose distance to the
     /// cell border is at least `core` times the cell's largest. Default 0.6; `(0, 1]`.
     pub core: f64,
@@ -38,12 +47,12 @@ pub struct FitParams {
 
 impl Default for FitParams {
     fn default() -> Self {
-        Self { tileable: true, segments: 3, smooth: 0.7, marker_level: 0.25, min_cell_area: 6, core: 0.6, seed: 1 }
+        Self { tileable: true, segments: 3, smooth: 0.7, dynamics: 0.12, merge_rounds: 8, core: 0.6, seed: 1 }
     }
 }
 
 /// The fitted pattern, its Pearson correlation with the input height and the
-/// number of watershed cells found.
+/// number of watershed cells found (before merging).
 #[derive(Clone, Debug, PartialEq)]
 pub struct CrackFit {
     pub pattern: CrackPattern,
@@ -104,37 +113,68 @@ pub fn watershed(elevation: &[f32], w: usize, h: usize, markers: &[u32], periodi
     label
 }
 
-/// Connected components (4-neighbours) of `mask`, labelled in scan order;
-/// components smaller than `min_area` stay `NONE`.
-fn components(mask: &[bool], w: usize, h: usize, periodic: bool, min_area: usize) -> (Vec<u32>, usize) {
-    let mut label = vec![NONE; w * h];
-    let mut seen = vec![false; w * h];
-    let mut count = 0u32;
-    let mut queue = VecDeque::new();
-    for start in 0..w * h {
-        if !mask[start] || seen[start] {
-            continue;
+/// Watershed markers: the maxima of `height` whose dynamics is at least
+/// `min_dynamics`, as single labelled texels in scan order (`NONE`
+/// elsewhere), and their count. The dynamics of a maximum is the drop from
+/// it to the highest pass towards a higher maximum; the highest maximum
+/// always counts. Union-find over the texels in decreasing height (ties:
+/// lower index first), so the result is deterministic; a flat plateau is one
+/// maximum.
+pub fn dynamics_markers(height: &[f32], w: usize, h: usize, periodic: bool, min_dynamics: f32) -> (Vec<u32>, usize) {
+    let n = w * h;
+    assert_eq!(height.len(), n, "dynamics_markers height");
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    order.sort_by(|&a, &b| height[b as usize].total_cmp(&height[a as usize]).then(a.cmp(&b)));
+    let mut rank = vec![0u32; n];
+    for (r, &j) in order.iter().enumerate() {
+        rank[j as usize] = r as u32;
+    }
+    fn find(parent: &mut [u32], mut a: u32) -> u32 {
+        while parent[a as usize] != a {
+            let g = parent[parent[a as usize] as usize];
+            parent[a as usize] = g;
+            a = g;
         }
-        let mut members = vec![start];
-        seen[start] = true;
-        queue.push_back(start);
-        while let Some(j) = queue.pop_front() {
-            for nb in neighbours(j % w, j / w, w, h, periodic) {
-                if mask[nb] && !seen[nb] {
-                    seen[nb] = true;
-                    members.push(nb);
-                    queue.push_back(nb);
+        a
+    }
+    // `parent` NONE: not reached yet; a root's maximum is the root itself
+    // (the first texel of a component in the order).
+    let mut parent = vec![NONE; n];
+    let mut keep = vec![false; n];
+    let mut roots: Vec<u32> = Vec::with_capacity(4);
+    for &j in &order {
+        let ju = j as usize;
+        roots.clear();
+        for nb in neighbours(ju % w, ju / w, w, h, periodic) {
+            if parent[nb] != NONE {
+                let r = find(&mut parent, nb as u32);
+                if !roots.contains(&r) {
+                    roots.push(r);
                 }
             }
         }
-        if members.len() >= min_area {
-            for m in members {
-                label[m] = count;
+        let Some(&top) = roots.iter().min_by_key(|&&r| rank[r as usize]) else {
+            parent[ju] = j;
+            continue;
+        };
+        parent[ju] = top;
+        for &r in roots.iter().filter(|&&r| r != top) {
+            if height[r as usize] - height[ju] >= min_dynamics {
+                keep[r as usize] = true;
             }
-            count += 1;
+            parent[r as usize] = top;
         }
     }
-    (label, count as usize)
+    if let Some(&first) = order.first() {
+        keep[first as usize] = true;
+    }
+    let mut markers = vec![NONE; n];
+    let mut count = 0u32;
+    for (m, _) in markers.iter_mut().zip(&keep).filter(|(_, &k)| k) {
+        *m = count;
+        count += 1;
+    }
+    (markers, count as usize)
 }
 
 /// A polyline through the core of a cell's medial axis: the points are
@@ -193,56 +233,12 @@ fn pearson(a: &[f32], b: &[f32]) -> f64 {
     sab / (saa * sbb).sqrt()
 }
 
-/// Fits a one-scale crack pattern to channel 0 of `height` (cracks are low).
-pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
-    let (w, h) = (height.width(), height.height());
-    if w == 0 || h == 0 || height.channels() == 0 {
-        return Err(CrackError::BadImage { expected: "a non-empty height map", got: format!("{w}x{h}") });
-    }
-    let checks = [
-        ("segments", p.segments as f64, (1..=32).contains(&p.segments), "1..=32"),
-        ("smooth", p.smooth, (0.0..=16.0).contains(&p.smooth), "[0, 16]"),
-        ("marker_level", p.marker_level, p.marker_level > 0.0 && p.marker_level < 1.0, "(0, 1)"),
-        ("min_cell_area", p.min_cell_area as f64, p.min_cell_area >= 1, "1.."),
-        ("core", p.core, p.core > 0.0 && p.core <= 1.0, "(0, 1]"),
-    ];
-    for (name, value, ok, range) in checks {
-        super::check(name, value, ok, range)?;
-    }
-    let raw: Vec<f32> = (0..w * h).map(|j| height.data()[j * height.channels()]).collect();
-    if let Some(j) = raw.iter().position(|v| !v.is_finite()) {
-        return Err(CrackError::NonFinite { what: "height sample", index: j });
-    }
-    let periodic = p.tileable;
-    let mut sorted = raw.clone();
-    sorted.sort_by(f32::total_cmp);
-    let plateau = sorted[((sorted.len() - 1) as f64 * 0.99) as usize];
-    let observed: Vec<f32> = raw.iter().map(|&v| v - plateau).collect();
-
-    let mut smooth = raw.clone();
-    gaussian_blur(&mut smooth, w, h, p.smooth, periodic);
-    let (lo, hi) = smooth.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-    let mut params = CrackParams {
-        width: w,
-        height: h,
-        seed: p.seed,
-        tileable: periodic,
-        scales: vec![ScaleParams { sites: 0, segments: p.segments, ..ScaleParams::default() }],
-        ..CrackParams::default()
-    };
-    params.max_texels = params.max_texels.max(w * h);
-    if hi - lo <= f32::EPSILON * hi.abs().max(lo.abs()).max(1.0) * 16.0 {
-        // A flat map has no cracks: the empty pattern.
-        let height = render(&[], &params)?;
-        return Ok(CrackFit { pattern: CrackPattern { params, sites: vec![], height }, correlation: 0.0, cells: 0 });
-    }
-    let level = hi - p.marker_level as f32 * (hi - lo);
-    let mask: Vec<bool> = smooth.iter().map(|&v| v >= level).collect();
-    let (markers, cells) = components(&mask, w, h, periodic, p.min_cell_area);
-    let elevation: Vec<f32> = smooth.iter().map(|&v| -v).collect();
-    let label = watershed(&elevation, w, h, &markers, periodic);
-
-    // Distance of every texel to its cell border.
+/// Medial-axis core of every cell: the texel centres on a ridge of the
+/// distance to the cell border (a local maximum along some axis) at least
+/// `core` times the cell's largest distance, unwrapped around the cell's
+/// deepest texel when periodic. Cells without a core are left out.
+fn medial_cores(label: &[u32], cells: usize, dom: &Domain, core: f64) -> Vec<Vec<[f64; 2]>> {
+    let (w, h, periodic) = (dom.w, dom.h, dom.periodic);
     let border: Vec<f64> = (0..w * h)
         .map(|j| {
             let diff = neighbours(j % w, j / w, w, h, periodic).any(|nb| label[nb] != label[j]);
@@ -263,7 +259,6 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
             best[l as usize] = (d[j], j);
         }
     }
-    // Medial axis: texels whose distance is a local maximum along some axis.
     let at = |x: i64, y: i64| -> Option<f64> {
         if periodic {
             Some(d[y.rem_euclid(h as i64) as usize * w + x.rem_euclid(w as i64) as usize])
@@ -273,7 +268,7 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
             Some(d[y as usize * w + x as usize])
         }
     };
-    let mut core: Vec<Vec<[f64; 2]>> = vec![Vec::new(); cells];
+    let mut cores: Vec<Vec<[f64; 2]>> = vec![Vec::new(); cells];
     for j in 0..w * h {
         let l = label[j];
         if l == NONE {
@@ -281,7 +276,7 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
         }
         let (x, y) = ((j % w) as i64, (j / w) as i64);
         let (dmax, ref_j) = best[l as usize];
-        if d[j] < p.core * dmax {
+        if d[j] < core * dmax {
             continue;
         }
         let ridge = [(1, 0), (0, 1), (1, 1), (1, -1)].iter().any(|&(dx, dy)| {
@@ -290,30 +285,399 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
             d[j] >= a && d[j] >= b
         });
         if ridge {
-            // Unwrap relative to the cell's deepest texel.
             let (rx, ry) = ((ref_j % w) as f64, (ref_j / w) as f64);
-            let mut px = x as f64;
-            let mut py = y as f64;
+            let (mut px, mut py) = (x as f64, y as f64);
             if periodic {
                 px -= ((px - rx) / w as f64).round() * w as f64;
                 py -= ((py - ry) / h as f64).round() * h as f64;
             }
-            core[l as usize].push([px + 0.5, py + 0.5]);
+            cores[l as usize].push([px + 0.5, py + 0.5]);
         }
     }
-    let mut sites = Vec::with_capacity(cells);
-    for pts in core.iter().filter(|c| !c.is_empty()) {
-        let mut poly = polyline_from(pts, p.segments);
-        let c = Site::new(0, poly.clone()).cog();
-        if periodic {
-            let sx = (c[0] / w as f64).floor() * w as f64;
-            let sy = (c[1] / h as f64).floor() * h as f64;
-            for q in &mut poly {
-                q[0] -= sx;
-                q[1] -= sy;
+    cores.retain(|c| !c.is_empty());
+    cores
+}
+
+/// The site of a medial-axis core: its polyline scaled by `k` about its
+/// centre, shifted by whole periods so the centre lies in the tile.
+fn site_from(core: &[[f64; 2]], segments: usize, k: f64, dom: &Domain) -> Site {
+    let poly = polyline_from(core, segments);
+    let c = Site::new(0, poly.clone()).cog();
+    let (sx, sy) = if dom.periodic {
+        ((c[0] / dom.w as f64).floor() * dom.w as f64, (c[1] / dom.h as f64).floor() * dom.h as f64)
+    } else {
+        (0.0, 0.0)
+    };
+    Site::new(0, poly.iter().map(|q| [c[0] - sx + k * (q[0] - c[0]), c[1] - sy + k * (q[1] - c[1])]).collect())
+}
+
+/// A box of texels `x.0..=x.1` by `y.0..=y.1` (unwrapped when periodic,
+/// at most one period across; clipped to the grid otherwise).
+#[derive(Clone, Copy)]
+struct Region {
+    x: (i64, i64),
+    y: (i64, i64),
+}
+
+fn span(lo: f64, hi: f64, n: usize, periodic: bool) -> (i64, i64) {
+    let (a, b, n) = (lo.floor() as i64, hi.ceil() as i64, n as i64);
+    if !periodic {
+        (a.max(0), b.min(n - 1))
+    } else if b - a + 1 >= n {
+        (0, n - 1)
+    } else {
+        (a, b)
+    }
+}
+
+fn spans_overlap(a: (i64, i64), b: (i64, i64), n: usize, periodic: bool) -> bool {
+    if !periodic {
+        return a.0 <= b.1 && b.0 <= a.1;
+    }
+    let n = n as i64;
+    if a.1 - a.0 + 1 >= n || b.1 - b.0 + 1 >= n {
+        return true;
+    }
+    let (a0, b0) = (a.0.rem_euclid(n), b.0.rem_euclid(n));
+    let (a1, b1) = (a0 + a.1 - a.0, b0 + b.1 - b.0);
+    [-n, 0, n].iter().any(|&s| a0 <= b1 + s && b0 + s <= a1)
+}
+
+impl Region {
+    /// The bounding box of `site` grown by `margin` on every side.
+    fn around(site: &Site, margin: f64, dom: &Domain) -> Self {
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for q in &site.points {
+            lo = [lo[0].min(q[0]), lo[1].min(q[1])];
+            hi = [hi[0].max(q[0]), hi[1].max(q[1])];
+        }
+        Region {
+            x: span(lo[0] - margin, hi[0] + margin, dom.w, dom.periodic),
+            y: span(lo[1] - margin, hi[1] + margin, dom.h, dom.periodic),
+        }
+    }
+
+    fn overlaps(&self, o: &Region, dom: &Domain) -> bool {
+        spans_overlap(self.x, o.x, dom.w, dom.periodic) && spans_overlap(self.y, o.y, dom.h, dom.periodic)
+    }
+
+    /// Sum of squared residuals `observed - amount * field` over the box.
+    fn sse(&self, observed: &[f32], field: &[f32], amount: f64, dom: &Domain) -> f64 {
+        let mut e = 0.0;
+        for y in self.y.0..=self.y.1 {
+            let row = y.rem_euclid(dom.h as i64) as usize * dom.w;
+            for x in self.x.0..=self.x.1 {
+                let j = row + x.rem_euclid(dom.w as i64) as usize;
+                e += (observed[j] as f64 - amount * field[j] as f64).powi(2);
             }
         }
-        sites.push(Site::new(0, poly));
+        e
+    }
+}
+
+/// A fitted cell during merging: its medial-axis core and its site.
+struct Piece {
+    id: usize,
+    core: Vec<[f64; 2]>,
+    site: Site,
+}
+
+/// Comparing candidate patterns with the input by rendering them.
+struct Synth<'a> {
+    dom: Domain,
+    segments: usize,
+    /// The input height relative to its plateau level.
+    observed: &'a [f32],
+    /// One scale; its `crack_width` is set per render.
+    params: CrackParams,
+}
+
+impl Synth<'_> {
+    fn render(&self, sites: &[Site], width: f64, spacing: Option<f64>) -> Result<Image, CrackError> {
+        let mut params = self.params.clone();
+        params.scales[0].crack_width = width;
+        Ok(render_spaced(sites, &params, spacing)?.0)
+    }
+
+    /// The medial-axis core is shorter or longer than the site it came from:
+    /// searches a global length factor `k` about each site's centre and the
+    /// crack width; for each, the depth factor is a least-squares fit.
+    /// Returns `(k, width, amount)`.
+    fn search(&self, cores: &[Vec<[f64; 2]>]) -> Result<(f64, f64, f64), CrackError> {
+        let mut best: Option<(f64, f64, f64, f64)> = None;
+        for &k in &[0.5, 0.75, 1.0, 1.25, 1.5] {
+            let trial: Vec<Site> = cores.iter().map(|c| site_from(c, self.segments, k, &self.dom)).collect();
+            for &width in &[0.75, 1.0, 1.5, 2.0, 3.0, 4.5] {
+                let r = self.render(&trial, width, None)?;
+                let (mut num, mut den) = (0.0, 0.0);
+                for (&o, &v) in self.observed.iter().zip(r.data()) {
+                    num += o as f64 * v as f64;
+                    den += v as f64 * v as f64;
+                }
+                let amount = if den > 0.0 { num / den } else { 0.0 };
+                let err: f64 =
+                    self.observed.iter().zip(r.data()).map(|(&o, &v)| (o as f64 - amount * v as f64).powi(2)).sum();
+                if best.is_none_or(|b| err < b.0) {
+                    best = Some((err, k, width, amount));
+                }
+            }
+        }
+        let (_, k, width, amount) = best.expect("at least one trial");
+        Ok((k, width, amount))
+    }
+
+    /// Two pieces as one: the union of their cores (the second shifted to
+    /// the first's periodic image) and its site.
+    fn merged(&self, a: &Piece, b: &Piece, k: f64, id: usize) -> Piece {
+        let mean = |c: &[[f64; 2]]| {
+            let n = c.len() as f64;
+            c.iter().fold([0.0, 0.0], |s, p| [s[0] + p[0] / n, s[1] + p[1] / n])
+        };
+        let (ca, cb) = (mean(&a.core), mean(&b.core));
+        let d = self.dom.delta(cb, ca);
+        let shift = [ca[0] + d[0] - cb[0], ca[1] + d[1] - cb[1]];
+        let mut core = a.core.clone();
+        core.extend(b.core.iter().map(|p| [p[0] + shift[0], p[1] + shift[1]]));
+        let site = site_from(&core, self.segments, k, &self.dom);
+        Piece { id, core, site }
+    }
+
+    /// Merging by synthesis. Each round lists the pairs of pieces whose
+    /// centres are within reach (the mean spacing plus half their lengths
+    /// along the line joining them), nearest first, and tries them in
+    /// batches of pairs far enough apart not to see each other's change: a
+    /// batch is rendered at once (the mean spacing held fixed, so the crack
+    /// depths elsewhere stay), and a pair is merged where the squared error
+    /// over its neighbourhood drops. A rejected pair is not tried again.
+    fn merge(
+        &self,
+        cores: Vec<Vec<[f64; 2]>>,
+        (k, width, amount): (f64, f64, f64),
+        rounds: usize,
+    ) -> Result<Vec<Vec<[f64; 2]>>, CrackError> {
+        let dom = self.dom;
+        let mut pieces: Vec<Piece> = cores
+            .into_iter()
+            .enumerate()
+            .map(|(id, core)| {
+                let site = site_from(&core, self.segments, k, &dom);
+                Piece { id, core, site }
+            })
+            .collect();
+        let mut next_id = pieces.len();
+        let mut rejected = std::collections::HashSet::new();
+        for _ in 0..rounds {
+            let n = pieces.len();
+            let spacing = ((dom.w * dom.h) as f64 / n.max(1) as f64).sqrt();
+            let geo: Vec<([f64; 2], [f64; 2], f64)> = pieces
+                .iter()
+                .map(|pc| {
+                    let (a, b) = (pc.site.points[0], *pc.site.points.last().expect("non-empty"));
+                    let len = super::dist(a, b);
+                    let axis = if len > 1e-9 { [(b[0] - a[0]) / len, (b[1] - a[1]) / len] } else { [0.0, 0.0] };
+                    (pc.site.cog(), axis, pc.site.length())
+                })
+                .collect();
+            let mut pending: Vec<(f64, usize, usize)> = Vec::new();
+            for i in 0..n {
+                for j in i + 1..n {
+                    if rejected.contains(&(pieces[i].id, pieces[j].id)) {
+                        continue;
+                    }
+                    let d = dom.delta(geo[j].0, geo[i].0);
+                    let dist = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                    let u = if dist > 1e-9 { [d[0] / dist, d[1] / dist] } else { [0.0, 0.0] };
+                    let along = |g: &([f64; 2], [f64; 2], f64)| g.2 * (g.1[0] * u[0] + g.1[1] * u[1]).abs();
+                    let reach = spacing + 0.5 * (along(&geo[i]) + along(&geo[j]));
+                    if dist <= reach {
+                        pending.push((dist / reach, i, j));
+                    }
+                }
+            }
+            if pending.is_empty() {
+                break;
+            }
+            pending.sort_by(|a, b| a.0.total_cmp(&b.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+            let mut current: Vec<Option<Piece>> = pieces.into_iter().map(Some).collect();
+            let mut added: Vec<Piece> = Vec::new();
+            let sites_of = |current: &[Option<Piece>], added: &[Piece], skip: &[bool], extra: &[&Piece]| -> Vec<Site> {
+                current
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(i, p)| p.as_ref().filter(|_| !skip[i]))
+                    .chain(added)
+                    .chain(extra.iter().copied())
+                    .map(|p| p.site.clone())
+                    .collect()
+            };
+            let none = vec![false; n];
+            let mut base = self.render(&sites_of(&current, &added, &none, &[]), width, Some(spacing))?;
+            let mut merged_any = false;
+            while !pending.is_empty() {
+                let mut batch: Vec<(usize, usize, Piece, Region)> = Vec::new();
+                let mut in_batch = vec![false; n];
+                let mut rest = Vec::new();
+                for (score, i, j) in pending.drain(..) {
+                    let (Some(a), Some(b)) = (&current[i], &current[j]) else { continue };
+                    if in_batch[i] || in_batch[j] {
+                        rest.push((score, i, j));
+                        continue;
+                    }
+                    let m = self.merged(a, b, k, next_id);
+                    let region = Region::around(&m.site, spacing, &dom);
+                    if batch.iter().any(|b| b.3.overlaps(&region, &dom)) {
+                        rest.push((score, i, j));
+                        continue;
+                    }
+                    next_id += 1;
+                    in_batch[i] = true;
+                    in_batch[j] = true;
+                    batch.push((i, j, m, region));
+                }
+                pending = rest;
+                if batch.is_empty() {
+                    break;
+                }
+                let extra: Vec<&Piece> = batch.iter().map(|b| &b.2).collect();
+                let trial = self.render(&sites_of(&current, &added, &in_batch, &extra), width, Some(spacing))?;
+                let mut accepted = false;
+                for (i, j, m, region) in batch {
+                    let before = region.sse(self.observed, base.data(), amount, &dom);
+                    let after = region.sse(self.observed, trial.data(), amount, &dom);
+                    if after < before {
+                        current[i] = None;
+                        current[j] = None;
+                        added.push(m);
+                        accepted = true;
+                    } else {
+                        let (a, b) = (current[i].as_ref().expect("in batch").id, current[j].as_ref().expect("in batch").id);
+                        rejected.insert((a, b));
+                    }
+                }
+                if accepted {
+                    merged_any = true;
+                    base = self.render(&sites_of(&current, &added, &none, &[]), width, Some(spacing))?;
+                }
+            }
+            pieces = current.into_iter().flatten().chain(added).collect();
+            if !merged_any {
+                break;
+            }
+        }
+        Ok(pieces.into_iter().map(|p| p.core).collect())
+    }
+
+    /// Per-site refinement by synthesis: every site in turn is scaled by
+    /// each of `factors` about its centre (in batches of sites far enough
+    /// apart, as in [`Synth::merge`]) and keeps the change where the
+    /// squared error over its neighbourhood drops. A single global length
+    /// factor cannot serve both a merged site, whose core spans most of its
+    /// polyline, and a cell whose core is a short piece of its medial axis.
+    fn refine(&self, mut sites: Vec<Site>, width: f64, amount: f64, factors: &[f64]) -> Result<Vec<Site>, CrackError> {
+        let dom = self.dom;
+        let n = sites.len();
+        let spacing = ((dom.w * dom.h) as f64 / n.max(1) as f64).sqrt();
+        let scaled = |s: &Site, f: f64| {
+            let c = s.cog();
+            Site::new(0, s.points.iter().map(|q| [c[0] + f * (q[0] - c[0]), c[1] + f * (q[1] - c[1])]).collect())
+        };
+        for &f in factors {
+            let mut base = self.render(&sites, width, Some(spacing))?;
+            let mut todo: Vec<usize> = (0..n).collect();
+            while !todo.is_empty() {
+                let mut batch: Vec<(usize, Site, Region)> = Vec::new();
+                let mut rest = Vec::new();
+                for i in todo.drain(..) {
+                    let v = scaled(&sites[i], f);
+                    let region = Region::around(if f > 1.0 { &v } else { &sites[i] }, spacing, &dom);
+                    if batch.iter().any(|b| b.2.overlaps(&region, &dom)) {
+                        rest.push(i);
+                    } else {
+                        batch.push((i, v, region));
+                    }
+                }
+                todo = rest;
+                let mut trial_sites = sites.clone();
+                for (i, v, _) in &batch {
+                    trial_sites[*i] = v.clone();
+                }
+                let trial = self.render(&trial_sites, width, Some(spacing))?;
+                let mut accepted = false;
+                for (i, v, region) in batch {
+                    let before = region.sse(self.observed, base.data(), amount, &dom);
+                    if region.sse(self.observed, trial.data(), amount, &dom) < before {
+                        sites[i] = v;
+                        accepted = true;
+                    }
+                }
+                if accepted {
+                    base = self.render(&sites, width, Some(spacing))?;
+                }
+            }
+        }
+        Ok(sites)
+    }
+}
+
+/// Fits a one-scale crack pattern to channel 0 of `height` (cracks are low).
+pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
+    let (w, h) = (height.width(), height.height());
+    if w == 0 || h == 0 || height.channels() == 0 {
+        return Err(CrackError::BadImage { expected: "a non-empty height map", got: format!("{w}x{h}") });
+    }
+    let checks = [
+        ("segments", p.segments as f64, (1..=32).contains(&p.segments), "1..=32"),
+        ("smooth", p.smooth, (0.0..=16.0).contains(&p.smooth), "[0, 16]"),
+        ("dynamics", p.dynamics, p.dynamics > 0.0 && p.dynamics < 1.0, "(0, 1)"),
+        ("merge_rounds", p.merge_rounds as f64, p.merge_rounds <= 64, "0..=64"),
+        ("core", p.core, p.core > 0.0 && p.core <= 1.0, "(0, 1]"),
+    ];
+    for (name, value, ok, range) in checks {
+        super::check(name, value, ok, range)?;
+    }
+    let raw: Vec<f32> = (0..w * h).map(|j| height.data()[j * height.channels()]).collect();
+    if let Some(j) = raw.iter().position(|v| !v.is_finite()) {
+        return Err(CrackError::NonFinite { what: "height sample", index: j });
+    }
+    let periodic = p.tileable;
+    let dom = Domain { w, h, periodic };
+    let mut sorted = raw.clone();
+    sorted.sort_by(f32::total_cmp);
+    let plateau = sorted[((sorted.len() - 1) as f64 * 0.99) as usize];
+    let observed: Vec<f32> = raw.iter().map(|&v| v - plateau).collect();
+
+    let mut smooth = raw.clone();
+    gaussian_blur(&mut smooth, w, h, p.smooth, periodic);
+    let (lo, hi) = smooth.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let mut params = CrackParams {
+        width: w,
+        height: h,
+        seed: p.seed,
+        tileable: periodic,
+        scales: vec![ScaleParams { sites: 0, segments: p.segments, amount: 1.0, blur: 0.0, ..ScaleParams::default() }],
+        ..CrackParams::default()
+    };
+    params.max_texels = params.max_texels.max(w * h);
+    if hi - lo <= f32::EPSILON * hi.abs().max(lo.abs()).max(1.0) * 16.0 {
+        // A flat map has no cracks: the empty pattern.
+        let height = render(&[], &params)?;
+        return Ok(CrackFit { pattern: CrackPattern { params, sites: vec![], height }, correlation: 0.0, cells: 0 });
+    }
+    let (markers, cells) = dynamics_markers(&smooth, w, h, periodic, p.dynamics as f32 * (hi - lo));
+    let elevation: Vec<f32> = smooth.iter().map(|&v| -v).collect();
+    let label = watershed(&elevation, w, h, &markers, periodic);
+    let mut cores = medial_cores(&label, cells, &dom, p.core);
+    params.max_sites = params.max_sites.max(cores.len());
+
+    let synth = Synth { dom, segments: p.segments, observed: &observed, params: params.clone() };
+    let first = synth.search(&cores)?;
+    if p.merge_rounds > 0 {
+        cores = synth.merge(cores, first, p.merge_rounds)?;
+    }
+    let (k, width, amount) = synth.search(&cores)?;
+    let mut sites: Vec<Site> = cores.iter().map(|c| site_from(c, p.segments, k, &dom)).collect();
+    if p.merge_rounds > 0 {
+        sites = synth.refine(sites, width, amount, &[0.7, 1.4, 0.85, 1.18])?;
     }
 
     // Shape statistics of the sites.
@@ -321,7 +685,7 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
     let spacing = ((w * h) as f64 / n.max(1) as f64).sqrt();
     let (mut c2, mut s2) = (0.0, 0.0);
     for s in &sites {
-        let (a, b) = (s.points[0], *s.points.last().unwrap());
+        let (a, b) = (s.points[0], *s.points.last().expect("non-empty"));
         let ang = (b[1] - a[1]).atan2(b[0] - a[0]);
         let l = s.length();
         c2 += l * (2.0 * ang).cos();
@@ -329,52 +693,15 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
     }
     let total_len: f64 = sites.iter().map(|s| s.length()).sum();
     let resultant = if total_len > 0.0 { (c2 * c2 + s2 * s2).sqrt() / total_len } else { 1.0 };
-    params.max_sites = params.max_sites.max(n);
     params.scales[0] = ScaleParams {
         sites: n,
         orientation_deg: (0.5 * s2.atan2(c2)).to_degrees(),
         regularity: resultant.clamp(0.0, 1.0),
-        segments: p.segments,
-        amount: 1.0,
-        blur: 0.0,
-        ..ScaleParams::default()
+        length: (total_len / n.max(1) as f64 / spacing).min(4.0),
+        crack_width: width,
+        amount,
+        ..params.scales[0].clone()
     };
-
-    // The medial-axis core is shorter or longer than the site it came from:
-    // search a global length factor about each site's centre and the crack
-    // width; for each, the depth factor is a least-squares fit.
-    let scaled = |k: f64| -> Vec<Site> {
-        sites
-            .iter()
-            .map(|s| {
-                let c = s.cog();
-                Site::new(0, s.points.iter().map(|q| [c[0] + k * (q[0] - c[0]), c[1] + k * (q[1] - c[1])]).collect())
-            })
-            .collect()
-    };
-    let mut best_fit: Option<(f64, f64, f64, f64)> = None;
-    for &k in &[0.5, 0.75, 1.0, 1.25, 1.5] {
-        let trial = scaled(k);
-        for &width in &[0.75, 1.0, 1.5, 2.0, 3.0, 4.5] {
-            params.scales[0].crack_width = width;
-            let r = render(&trial, &params)?;
-            let (mut num, mut den) = (0.0, 0.0);
-            for (&o, &v) in observed.iter().zip(r.data()) {
-                num += o as f64 * v as f64;
-                den += v as f64 * v as f64;
-            }
-            let amount = if den > 0.0 { num / den } else { 0.0 };
-            let err: f64 = observed.iter().zip(r.data()).map(|(&o, &v)| (o as f64 - amount * v as f64).powi(2)).sum();
-            if best_fit.is_none_or(|b| err < b.0) {
-                best_fit = Some((err, k, width, amount));
-            }
-        }
-    }
-    let (_, k, width, amount) = best_fit.expect("at least one trial");
-    let sites = scaled(k);
-    params.scales[0].length = (sites.iter().map(|s| s.length()).sum::<f64>() / n.max(1) as f64 / spacing).min(4.0);
-    params.scales[0].crack_width = width;
-    params.scales[0].amount = amount;
     let fitted = render(&sites, &params)?;
     let correlation = pearson(&raw, fitted.data());
     Ok(CrackFit { pattern: CrackPattern { params, sites, height: fitted }, correlation, cells })
@@ -459,5 +786,109 @@ mod tests {
             fit(&Image::zeros(8, 8, 1), &FitParams { core: 0.0, ..Default::default() }),
             Err(CrackError::Param { .. })
         ));
+    }
+}
+
+#[cfg(test)]
+mod diag {
+    use super::*;
+    use crate::crack::generate;
+    use std::io::Write;
+
+    fn dump(name: &str, v: &[f32]) {
+        let mut f = std::fs::File::create(format!("/tmp/diag/{name}.f32")).unwrap();
+        for x in v {
+            f.write_all(&x.to_le_bytes()).unwrap();
+        }
+    }
+
+    #[test]
+    #[ignore]
+    fn diag_dump() {
+        std::fs::create_dir_all("/tmp/diag").unwrap();
+        let length: f64 = std::env::var("LEN").map(|s| s.parse().unwrap()).unwrap_or(2.0);
+        let seed: u64 = std::env::var("SEED").map(|s| s.parse().unwrap()).unwrap_or(3);
+        let (w, h) = (128usize, 128usize);
+        let gp = CrackParams {
+            width: w,
+            height: h,
+            seed,
+            tileable: true,
+            scales: vec![ScaleParams { sites: 60, length, regularity: 0.5, crack_width: 1.5, ..ScaleParams::default() }],
+            ..CrackParams::default()
+        };
+        let g = generate(&gp, None).unwrap();
+        dump("height", g.height.data());
+        // True cells by brute force.
+        let dom = super::super::render::Domain { w, h, periodic: true };
+        let mut truth = vec![0f32; w * h];
+        for j in 0..w * h {
+            let c = [(j % w) as f64 + 0.5, (j / w) as f64 + 0.5];
+            let mut best = (f64::INFINITY, 0);
+            for (i, s) in g.sites.iter().enumerate() {
+                let segs: Vec<([f64; 2], [f64; 2])> = if s.points.len() == 1 {
+                    vec![(s.points[0], s.points[0])]
+                } else {
+                    s.points.windows(2).map(|q| (q[0], q[1])).collect()
+                };
+                for (a, b) in segs {
+                    let da = dom.delta(c, a);
+                    let u = [b[0] - a[0], b[1] - a[1]];
+                    let l2 = u[0] * u[0] + u[1] * u[1];
+                    let t = if l2 > 0.0 { ((da[0] * u[0] + da[1] * u[1]) / l2).clamp(0.0, 1.0) } else { 0.0 };
+                    let d = (da[0] - t * u[0]).powi(2) + (da[1] - t * u[1]).powi(2);
+                    if d < best.0 {
+                        best = (d, i);
+                    }
+                }
+            }
+            truth[j] = best.1 as f32;
+        }
+        dump("truth", &truth);
+        let mut sites = Vec::new();
+        for s in &g.sites {
+            for p in &s.points {
+                sites.push(p[0] as f32);
+                sites.push(p[1] as f32);
+            }
+        }
+        dump("sites", &sites);
+        let ml: f64 = std::env::var("ML").map(|s| s.parse().unwrap()).unwrap_or(0.12);
+        let p = FitParams { dynamics: ml, ..FitParams::default() };
+        let raw: Vec<f32> = g.height.data().to_vec();
+        let mut smooth = raw.clone();
+        gaussian_blur(&mut smooth, w, h, p.smooth, true);
+        let (lo, hi) = smooth.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        let (markers, cells) = dynamics_markers(&smooth, w, h, true, p.dynamics as f32 * (hi - lo));
+        let elevation: Vec<f32> = smooth.iter().map(|&v| -v).collect();
+        let label = watershed(&elevation, w, h, &markers, true);
+        dump("smooth", &smooth);
+        dump("markers", &markers.iter().map(|&m| if m == NONE { -1.0 } else { m as f32 }).collect::<Vec<_>>());
+        dump("label", &label.iter().map(|&m| if m == NONE { -1.0 } else { m as f32 }).collect::<Vec<_>>());
+        let f = fit(&g.height, &p).unwrap();
+        eprintln!("lo {lo} hi {hi} cells {cells} sites {} corr {}", f.pattern.sites.len(), f.correlation);
+    }
+
+    #[test]
+    #[ignore]
+    fn diag_sweep() {
+        let ml: f64 = std::env::var("ML").map(|s| s.parse().unwrap()).unwrap_or(0.12);
+        let rounds: usize = std::env::var("ROUNDS").map(|s| s.parse().unwrap()).unwrap_or(8);
+        for length in [1.0, 1.5, 2.0] {
+            for seed in [3u64, 7, 9] {
+                let gp = CrackParams {
+                    width: 128,
+                    height: 128,
+                    seed,
+                    tileable: true,
+                    scales: vec![ScaleParams { sites: 60, length, regularity: 0.5, crack_width: 1.5, ..ScaleParams::default() }],
+                    ..CrackParams::default()
+                };
+                let g = generate(&gp, None).unwrap();
+                let t = std::time::Instant::now();
+                let f = fit(&g.height, &FitParams { dynamics: ml, merge_rounds: rounds, ..FitParams::default() }).unwrap();
+                eprintln!("len {length} seed {seed}: cells {} sites {} corr {:.3} ({:.2} s)", f.cells, f.pattern.sites.len(), f.correlation, t.elapsed().as_secs_f64());
+            }
+        }
     }
 }

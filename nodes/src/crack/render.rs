@@ -508,8 +508,15 @@ fn profile_tile(ctx: &ProfileCtx, x0: usize, y0: usize, rows: &mut [f32], s: &mu
     }
 }
 
-/// The height field of one scale's sites (before blur and amount).
-fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut RenderTimings) -> Vec<f32> {
+/// The height field of one scale's sites (before blur and amount); `spacing`
+/// replaces the mean site spacing `sqrt(area / total presence)` if given.
+fn render_scale(
+    dom: Domain,
+    sites: &[&Site],
+    sp: &ScaleParams,
+    spacing: Option<f64>,
+    times: &mut RenderTimings,
+) -> Vec<f32> {
     let (w, h) = (dom.w, dom.h);
     let n = w * h;
     let mut clock = Instant::now();
@@ -536,7 +543,7 @@ fn render_scale(dom: Domain, sites: &[&Site], sp: &ScaleParams, times: &mut Rend
     if prep.is_empty() || total_presence <= 0.0 {
         return vec![0.0; n];
     }
-    let spacing = ((w * h) as f64 / total_presence).sqrt();
+    let spacing = spacing.unwrap_or_else(|| ((w * h) as f64 / total_presence).sqrt());
 
     let (f, lab) = seeds(&dom, &prep, 0..prep.len());
     times.rasterize += lap(&mut clock);
@@ -576,6 +583,17 @@ pub fn render(sites: &[Site], params: &CrackParams) -> Result<Image, CrackError>
 
 /// [`render`] with the time spent in each stage (for the benchmark).
 pub fn render_timed(sites: &[Site], params: &CrackParams) -> Result<(Image, RenderTimings), CrackError> {
+    render_spaced(sites, params, None)
+}
+
+/// [`render_timed`] with every scale's mean site spacing fixed to `spacing`
+/// if given: the fit compares patterns of different site counts under the
+/// same crack depths.
+pub(crate) fn render_spaced(
+    sites: &[Site],
+    params: &CrackParams,
+    spacing: Option<f64>,
+) -> Result<(Image, RenderTimings), CrackError> {
     params.validate()?;
     check_sites(sites, params.scales.len())?;
     let dom = Domain { w: params.width, h: params.height, periodic: params.tileable };
@@ -583,7 +601,7 @@ pub fn render_timed(sites: &[Site], params: &CrackParams) -> Result<(Image, Rend
     let mut acc = vec![0.0f32; params.width * params.height];
     for (k, sp) in params.scales.iter().enumerate() {
         let mine: Vec<&Site> = sites.iter().filter(|s| s.scale == k).collect();
-        let hs = render_scale(dom, &mine, sp, &mut times);
+        let hs = render_scale(dom, &mine, sp, spacing, &mut times);
         let clock = Instant::now();
         acc.par_iter_mut().zip(&hs).for_each(|(a, v)| *a += (sp.amount * *v as f64) as f32);
         times.sum += clock.elapsed().as_secs_f64() * 1e3;
