@@ -91,7 +91,10 @@ pub struct CrackFit;
 impl Node for CrackFit {
     const KIND: &'static str = "CrackFit";
     // 3: the fitted field comes from the version 3 `Crack` render.
-    const VERSION: u32 = 3;
+    // 4: markers from maxima of enough dynamics, cells merged and sites
+    // refined by synthesis (params `dynamics`, `merge_rounds`,
+    // `refine_passes` replace `marker_level`, `min_cell_area`).
+    const VERSION: u32 = 4;
     const DOC: &'static str = "Fit a crack pattern to a height map (watershed cells, medial-axis polyline sites)";
     const INPUTS: &'static [Port] = &[Port::new("heightmap", &["Image"], "a height map (first channel)")];
     const OUTPUTS: &'static [Port] = &[

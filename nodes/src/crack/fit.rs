@@ -38,6 +38,10 @@ pub struct FitParams {
     pub dynamics: f64,
     /// Rounds of merging cells by synthesis; 0 keeps one site per cell. Default 8; `0..=64`.
     pub merge_rounds: usize,
+    /// Passes of per-site refinement by synthesis (scaling, end segments,
+    /// rotation, shift); each pass renders the field about 30 times per
+    /// move at 128 x 128. Default 2; `0..=8`.
+    pub refine_passes: usize,
     /// Medial-axis texels kept for the site are those whose distance to the
     /// cell border is at least `core` times the cell's largest. Default 0.6; `(0, 1]`.
     pub core: f64,
@@ -47,7 +51,16 @@ pub struct FitParams {
 
 impl Default for FitParams {
     fn default() -> Self {
-        Self { tileable: true, segments: 3, smooth: 0.7, dynamics: 0.12, merge_rounds: 8, core: 0.6, seed: 1 }
+        Self {
+            tileable: true,
+            segments: 3,
+            smooth: 0.7,
+            dynamics: 0.12,
+            merge_rounds: 8,
+            refine_passes: 2,
+            core: 0.6,
+            seed: 1,
+        }
     }
 }
 
@@ -361,6 +374,17 @@ impl Region {
         spans_overlap(self.x, o.x, dom.w, dom.periodic) && spans_overlap(self.y, o.y, dom.h, dom.periodic)
     }
 
+    /// Copies the box of `from` into `to`.
+    fn copy(&self, from: &[f32], to: &mut [f32], dom: &Domain) {
+        for y in self.y.0..=self.y.1 {
+            let row = y.rem_euclid(dom.h as i64) as usize * dom.w;
+            for x in self.x.0..=self.x.1 {
+                let j = row + x.rem_euclid(dom.w as i64) as usize;
+                to[j] = from[j];
+            }
+        }
+    }
+
     /// Sum of squared residuals `observed - amount * field` over the box.
     fn sse(&self, observed: &[f32], field: &[f32], amount: f64, dom: &Domain) -> f64 {
         let mut e = 0.0;
@@ -374,6 +398,69 @@ impl Region {
         e
     }
 }
+
+/// A change of one site tried by [`Synth::refine`], about its centre.
+#[derive(Clone, Copy)]
+enum Move {
+    Scale(f64),
+    /// Radians counter-clockwise (in texel coordinates).
+    Rotate(f64),
+    Shift(f64, f64),
+    /// The first (`false`) or last (`true`) end segment scaled by the factor.
+    End(bool, f64),
+}
+
+impl Move {
+    fn apply(self, s: &Site) -> Site {
+        let c = s.cog();
+        let map = |q: &[f64; 2]| {
+            let r = [q[0] - c[0], q[1] - c[1]];
+            match self {
+                Move::Scale(f) => [c[0] + f * r[0], c[1] + f * r[1]],
+                Move::Rotate(a) => {
+                    let (sn, cs) = a.sin_cos();
+                    [c[0] + cs * r[0] - sn * r[1], c[1] + sn * r[0] + cs * r[1]]
+                }
+                Move::Shift(dx, dy) => [q[0] + dx, q[1] + dy],
+                Move::End(..) => *q,
+            }
+        };
+        if let Move::End(last, f) = self {
+            let mut pts = s.points.clone();
+            let m = pts.len();
+            if m >= 2 {
+                let (e, q) = if last { (m - 1, m - 2) } else { (0, 1) };
+                pts[e] = [pts[q][0] + f * (pts[e][0] - pts[q][0]), pts[q][1] + f * (pts[e][1] - pts[q][1])];
+            }
+            return Site::new(s.scale, pts);
+        }
+        Site::new(s.scale, s.points.iter().map(map).collect())
+    }
+}
+
+/// The moves of the refinement: coarse, then fine.
+const MOVES: [Move; 16] = [
+    Move::Scale(0.7),
+    Move::Scale(1.4),
+    Move::End(false, 1.5),
+    Move::End(true, 1.5),
+    Move::End(false, 0.6),
+    Move::End(true, 0.6),
+    Move::Rotate(0.2),
+    Move::Rotate(-0.2),
+    Move::Shift(1.5, 0.0),
+    Move::Shift(-1.5, 0.0),
+    Move::Shift(0.0, 1.5),
+    Move::Shift(0.0, -1.5),
+    Move::Scale(0.85),
+    Move::Scale(1.18),
+    Move::Rotate(0.1),
+    Move::Rotate(-0.1),
+];
+
+/// The neighbourhood of a refined site: its bounding box grown by this
+/// many mean spacings (a moved site changes its cell and the cracks around it).
+const REFINE_MARGIN: f64 = 0.6;
 
 /// A fitted cell during merging: its medial-axis core and its site.
 struct Piece {
@@ -512,7 +599,6 @@ impl Synth<'_> {
             };
             let none = vec![false; n];
             let mut base = self.render(&sites_of(&current, &added, &none, &[]), width, Some(spacing))?;
-            let mut merged_any = false;
             while !pending.is_empty() {
                 let mut batch: Vec<(usize, usize, Piece, Region)> = Vec::new();
                 let mut in_batch = vec![false; n];
@@ -540,7 +626,6 @@ impl Synth<'_> {
                 }
                 let extra: Vec<&Piece> = batch.iter().map(|b| &b.2).collect();
                 let trial = self.render(&sites_of(&current, &added, &in_batch, &extra), width, Some(spacing))?;
-                let mut accepted = false;
                 for (i, j, m, region) in batch {
                     let before = region.sse(self.observed, base.data(), amount, &dom);
                     let after = region.sse(self.observed, trial.data(), amount, &dom);
@@ -548,17 +633,16 @@ impl Synth<'_> {
                         current[i] = None;
                         current[j] = None;
                         added.push(m);
-                        accepted = true;
+                        // The change stays inside the region (the batch rule).
+                        region.copy(trial.data(), base.data_mut(), &dom);
                     } else {
-                        let (a, b) = (current[i].as_ref().expect("in batch").id, current[j].as_ref().expect("in batch").id);
+                        let (a, b) =
+                            (current[i].as_ref().expect("in batch").id, current[j].as_ref().expect("in batch").id);
                         rejected.insert((a, b));
                     }
                 }
-                if accepted {
-                    merged_any = true;
-                    base = self.render(&sites_of(&current, &added, &none, &[]), width, Some(spacing))?;
-                }
             }
+            let merged_any = current.iter().any(Option::is_none);
             pieces = current.into_iter().flatten().chain(added).collect();
             if !merged_any {
                 break;
@@ -567,29 +651,27 @@ impl Synth<'_> {
         Ok(pieces.into_iter().map(|p| p.core).collect())
     }
 
-    /// Per-site refinement by synthesis: every site in turn is scaled by
-    /// each of `factors` about its centre (in batches of sites far enough
-    /// apart, as in [`Synth::merge`]) and keeps the change where the
-    /// squared error over its neighbourhood drops. A single global length
-    /// factor cannot serve both a merged site, whose core spans most of its
-    /// polyline, and a cell whose core is a short piece of its medial axis.
-    fn refine(&self, mut sites: Vec<Site>, width: f64, amount: f64, factors: &[f64]) -> Result<Vec<Site>, CrackError> {
+    /// Per-site refinement by synthesis: every site in turn is moved by each
+    /// of `moves` (in batches of sites far enough apart, as in
+    /// [`Synth::merge`]) and keeps the change where the squared error over
+    /// its neighbourhood drops. A single global length factor cannot serve
+    /// both a merged site, whose core spans most of its polyline, and a cell
+    /// whose core is a short piece of its medial axis; nor does a medial
+    /// axis cut by a crossing site give its direction exactly.
+    fn refine(&self, mut sites: Vec<Site>, width: f64, amount: f64, moves: &[Move]) -> Result<Vec<Site>, CrackError> {
         let dom = self.dom;
         let n = sites.len();
         let spacing = ((dom.w * dom.h) as f64 / n.max(1) as f64).sqrt();
-        let scaled = |s: &Site, f: f64| {
-            let c = s.cog();
-            Site::new(0, s.points.iter().map(|q| [c[0] + f * (q[0] - c[0]), c[1] + f * (q[1] - c[1])]).collect())
-        };
-        for &f in factors {
+        for mv in moves {
             let mut base = self.render(&sites, width, Some(spacing))?;
             let mut todo: Vec<usize> = (0..n).collect();
             while !todo.is_empty() {
                 let mut batch: Vec<(usize, Site, Region)> = Vec::new();
                 let mut rest = Vec::new();
                 for i in todo.drain(..) {
-                    let v = scaled(&sites[i], f);
-                    let region = Region::around(if f > 1.0 { &v } else { &sites[i] }, spacing, &dom);
+                    let v = mv.apply(&sites[i]);
+                    let both = Site::new(0, sites[i].points.iter().chain(&v.points).copied().collect());
+                    let region = Region::around(&both, REFINE_MARGIN * spacing, &dom);
                     if batch.iter().any(|b| b.2.overlaps(&region, &dom)) {
                         rest.push(i);
                     } else {
@@ -602,16 +684,12 @@ impl Synth<'_> {
                     trial_sites[*i] = v.clone();
                 }
                 let trial = self.render(&trial_sites, width, Some(spacing))?;
-                let mut accepted = false;
                 for (i, v, region) in batch {
                     let before = region.sse(self.observed, base.data(), amount, &dom);
                     if region.sse(self.observed, trial.data(), amount, &dom) < before {
                         sites[i] = v;
-                        accepted = true;
+                        region.copy(trial.data(), base.data_mut(), &dom);
                     }
-                }
-                if accepted {
-                    base = self.render(&sites, width, Some(spacing))?;
                 }
             }
         }
@@ -630,6 +708,7 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
         ("smooth", p.smooth, (0.0..=16.0).contains(&p.smooth), "[0, 16]"),
         ("dynamics", p.dynamics, p.dynamics > 0.0 && p.dynamics < 1.0, "(0, 1)"),
         ("merge_rounds", p.merge_rounds as f64, p.merge_rounds <= 64, "0..=64"),
+        ("refine_passes", p.refine_passes as f64, p.refine_passes <= 8, "0..=8"),
         ("core", p.core, p.core > 0.0 && p.core <= 1.0, "(0, 1]"),
     ];
     for (name, value, ok, range) in checks {
@@ -676,8 +755,8 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
     }
     let (k, width, amount) = synth.search(&cores)?;
     let mut sites: Vec<Site> = cores.iter().map(|c| site_from(c, p.segments, k, &dom)).collect();
-    if p.merge_rounds > 0 {
-        sites = synth.refine(sites, width, amount, &[0.7, 1.4, 0.85, 1.18])?;
+    for _ in 0..p.refine_passes {
+        sites = synth.refine(sites, width, amount, &MOVES)?;
     }
 
     // Shape statistics of the sites.
@@ -741,38 +820,71 @@ mod tests {
         cov / (va * vb).sqrt()
     }
 
+    fn round_trip(seed: u64, tileable: bool, length: f64) -> (f64, usize) {
+        let gp = CrackParams {
+            width: 128,
+            height: 128,
+            seed,
+            tileable,
+            scales: vec![ScaleParams {
+                sites: 60,
+                length,
+                regularity: 0.5,
+                crack_width: 1.5,
+                ..ScaleParams::default()
+            }],
+            ..CrackParams::default()
+        };
+        let g = generate(&gp, None).unwrap();
+        let f = fit(&g.height, &FitParams { tileable, ..FitParams::default() }).unwrap();
+        let again = render(&f.pattern.sites, &f.pattern.params).unwrap();
+        let c = corr(g.height.data(), again.data());
+        assert!((f.correlation - c).abs() < 1e-9);
+        (c, f.pattern.sites.len())
+    }
+
     #[test]
     fn fitting_a_generated_pattern_reproduces_its_heights_and_site_count() {
-        // Point sites up to polylines as long as the site spacing. Longer
-        // or straighter ones are not reproduced well enough: length 1 at
-        // regularity 0.9 correlates 0.79, and at length 1.5 watershed splits
-        // the long thin cells (about 78 cells for 60 sites) and the
-        // correlation falls to about 0.6.
-        let cases = [
-            (3u64, true, 0.6, 0.5),
-            (4, false, 0.0, 0.5),
-            (5, true, 0.6, 0.5),
-            (6, true, 0.3, 0.5),
-            (3, true, 1.0, 0.5),
-        ];
-        for (seed, tileable, length, regularity) in cases {
-            let gp = CrackParams {
-                width: 128,
-                height: 128,
-                seed,
-                tileable,
-                scales: vec![ScaleParams { sites: 60, length, regularity, crack_width: 1.5, ..ScaleParams::default() }],
-                ..CrackParams::default()
-            };
-            let g = generate(&gp, None).unwrap();
-            let f = fit(&g.height, &FitParams { tileable, ..FitParams::default() }).unwrap();
-            let again = render(&f.pattern.sites, &f.pattern.params).unwrap();
-            let c = corr(g.height.data(), again.data());
-            let n = f.pattern.sites.len() as f64;
+        // Point sites up to polylines one and a half site spacings long
+        // (length 1.5 crosses neighbours: the watershed finds about 83
+        // cells for the 60 sites, merging brings them back).
+        for (seed, tileable, length) in [(4u64, false, 0.0), (5, true, 0.6), (3, true, 1.0), (9, true, 1.5)] {
+            let (c, n) = round_trip(seed, tileable, length);
             assert!(c >= 0.8, "seed {seed} length {length}: correlation {c}");
-            assert!((n - 60.0).abs() <= 6.0, "seed {seed} length {length}: {n} sites for 60");
-            assert!((f.correlation - c).abs() < 1e-9);
+            assert!((n as f64 - 60.0).abs() <= 6.0, "seed {seed} length {length}: {n} sites for 60");
         }
+    }
+
+    #[test]
+    fn polylines_twice_the_spacing_are_fitted_short_of_the_target() {
+        // Length 2: most polylines cross one or more neighbours and the
+        // watershed finds 96 cells for 60 sites; merging and refinement
+        // recover the count but correlate about 0.7 (0.44 before them), short
+        // of the 0.8.
+        let (c, n) = round_trip(3, true, 2.0);
+        assert!(c >= 0.65, "correlation {c}");
+        assert!((n as f64 - 60.0).abs() <= 6.0, "{n} sites for 60");
+    }
+
+    #[test]
+    fn dynamics_markers_keep_the_maxima_that_stand_out() {
+        // A row of bumps: 1.0 at x 3, 0.8 at x 10 behind a pass at 0.5, and
+        // 0.55 at x 14 behind a pass at 0.5 (dynamics 0.05).
+        let hgt: [f32; 18] =
+            [0.0, 0.4, 0.8, 1.0, 0.8, 0.6, 0.5, 0.6, 0.7, 0.75, 0.8, 0.7, 0.6, 0.5, 0.55, 0.5, 0.3, 0.0];
+        let (m, n) = dynamics_markers(&hgt, 18, 1, false, 0.1);
+        assert_eq!(n, 2);
+        assert_eq!((m[3], m[10]), (0, 1));
+        assert_eq!(m.iter().filter(|&&v| v != NONE).count(), 2);
+        let (m, n) = dynamics_markers(&hgt, 18, 1, false, 0.04);
+        assert_eq!((n, m[14]), (3, 2));
+        let (m, n) = dynamics_markers(&hgt, 18, 1, false, 0.5);
+        assert_eq!((n, m[3]), (1, 0), "only the highest maximum");
+        // Periodic: the ends meet, so x 0 and x 17 are one basin's floor, not maxima.
+        let (_, n) = dynamics_markers(&hgt, 18, 1, true, 0.1);
+        assert_eq!(n, 2);
+        // A flat plateau is one maximum.
+        assert_eq!(dynamics_markers(&[2.0; 12], 4, 3, true, 0.1).1, 1);
     }
 
     #[test]
@@ -786,109 +898,9 @@ mod tests {
             fit(&Image::zeros(8, 8, 1), &FitParams { core: 0.0, ..Default::default() }),
             Err(CrackError::Param { .. })
         ));
-    }
-}
-
-#[cfg(test)]
-mod diag {
-    use super::*;
-    use crate::crack::generate;
-    use std::io::Write;
-
-    fn dump(name: &str, v: &[f32]) {
-        let mut f = std::fs::File::create(format!("/tmp/diag/{name}.f32")).unwrap();
-        for x in v {
-            f.write_all(&x.to_le_bytes()).unwrap();
-        }
-    }
-
-    #[test]
-    #[ignore]
-    fn diag_dump() {
-        std::fs::create_dir_all("/tmp/diag").unwrap();
-        let length: f64 = std::env::var("LEN").map(|s| s.parse().unwrap()).unwrap_or(2.0);
-        let seed: u64 = std::env::var("SEED").map(|s| s.parse().unwrap()).unwrap_or(3);
-        let (w, h) = (128usize, 128usize);
-        let gp = CrackParams {
-            width: w,
-            height: h,
-            seed,
-            tileable: true,
-            scales: vec![ScaleParams { sites: 60, length, regularity: 0.5, crack_width: 1.5, ..ScaleParams::default() }],
-            ..CrackParams::default()
-        };
-        let g = generate(&gp, None).unwrap();
-        dump("height", g.height.data());
-        // True cells by brute force.
-        let dom = super::super::render::Domain { w, h, periodic: true };
-        let mut truth = vec![0f32; w * h];
-        for j in 0..w * h {
-            let c = [(j % w) as f64 + 0.5, (j / w) as f64 + 0.5];
-            let mut best = (f64::INFINITY, 0);
-            for (i, s) in g.sites.iter().enumerate() {
-                let segs: Vec<([f64; 2], [f64; 2])> = if s.points.len() == 1 {
-                    vec![(s.points[0], s.points[0])]
-                } else {
-                    s.points.windows(2).map(|q| (q[0], q[1])).collect()
-                };
-                for (a, b) in segs {
-                    let da = dom.delta(c, a);
-                    let u = [b[0] - a[0], b[1] - a[1]];
-                    let l2 = u[0] * u[0] + u[1] * u[1];
-                    let t = if l2 > 0.0 { ((da[0] * u[0] + da[1] * u[1]) / l2).clamp(0.0, 1.0) } else { 0.0 };
-                    let d = (da[0] - t * u[0]).powi(2) + (da[1] - t * u[1]).powi(2);
-                    if d < best.0 {
-                        best = (d, i);
-                    }
-                }
-            }
-            truth[j] = best.1 as f32;
-        }
-        dump("truth", &truth);
-        let mut sites = Vec::new();
-        for s in &g.sites {
-            for p in &s.points {
-                sites.push(p[0] as f32);
-                sites.push(p[1] as f32);
-            }
-        }
-        dump("sites", &sites);
-        let ml: f64 = std::env::var("ML").map(|s| s.parse().unwrap()).unwrap_or(0.12);
-        let p = FitParams { dynamics: ml, ..FitParams::default() };
-        let raw: Vec<f32> = g.height.data().to_vec();
-        let mut smooth = raw.clone();
-        gaussian_blur(&mut smooth, w, h, p.smooth, true);
-        let (lo, hi) = smooth.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-        let (markers, cells) = dynamics_markers(&smooth, w, h, true, p.dynamics as f32 * (hi - lo));
-        let elevation: Vec<f32> = smooth.iter().map(|&v| -v).collect();
-        let label = watershed(&elevation, w, h, &markers, true);
-        dump("smooth", &smooth);
-        dump("markers", &markers.iter().map(|&m| if m == NONE { -1.0 } else { m as f32 }).collect::<Vec<_>>());
-        dump("label", &label.iter().map(|&m| if m == NONE { -1.0 } else { m as f32 }).collect::<Vec<_>>());
-        let f = fit(&g.height, &p).unwrap();
-        eprintln!("lo {lo} hi {hi} cells {cells} sites {} corr {}", f.pattern.sites.len(), f.correlation);
-    }
-
-    #[test]
-    #[ignore]
-    fn diag_sweep() {
-        let ml: f64 = std::env::var("ML").map(|s| s.parse().unwrap()).unwrap_or(0.12);
-        let rounds: usize = std::env::var("ROUNDS").map(|s| s.parse().unwrap()).unwrap_or(8);
-        for length in [1.0, 1.5, 2.0] {
-            for seed in [3u64, 7, 9] {
-                let gp = CrackParams {
-                    width: 128,
-                    height: 128,
-                    seed,
-                    tileable: true,
-                    scales: vec![ScaleParams { sites: 60, length, regularity: 0.5, crack_width: 1.5, ..ScaleParams::default() }],
-                    ..CrackParams::default()
-                };
-                let g = generate(&gp, None).unwrap();
-                let t = std::time::Instant::now();
-                let f = fit(&g.height, &FitParams { dynamics: ml, merge_rounds: rounds, ..FitParams::default() }).unwrap();
-                eprintln!("len {length} seed {seed}: cells {} sites {} corr {:.3} ({:.2} s)", f.cells, f.pattern.sites.len(), f.correlation, t.elapsed().as_secs_f64());
-            }
-        }
+        assert!(matches!(
+            fit(&Image::zeros(8, 8, 1), &FitParams { dynamics: 1.0, ..Default::default() }),
+            Err(CrackError::Param { .. })
+        ));
     }
 }
