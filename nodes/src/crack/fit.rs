@@ -867,6 +867,25 @@ mod tests {
     }
 
     #[test]
+    fn the_fit_does_not_depend_on_the_thread_count() {
+        let gp = CrackParams {
+            width: 64,
+            height: 48,
+            seed: 11,
+            scales: vec![ScaleParams { sites: 14, length: 1.5, ..ScaleParams::default() }],
+            ..CrackParams::default()
+        };
+        let g = generate(&gp, None).unwrap();
+        let run = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| fit(&g.height, &FitParams::default()).unwrap())
+        };
+        let (a, b) = (run(1), run(2));
+        assert_eq!(a, b);
+        assert!(a.pattern.sites.len() >= 2, "{} sites", a.pattern.sites.len());
+    }
+
+    #[test]
     fn dynamics_markers_keep_the_maxima_that_stand_out() {
         // A row of bumps: 1.0 at x 3, 0.8 at x 10 behind a pass at 0.5, and
         // 0.55 at x 14 behind a pass at 0.5 (dynamics 0.05).
