@@ -568,7 +568,8 @@ impl Synth<'_> {
             let mut pending: Vec<(f64, usize, usize)> = Vec::new();
             for i in 0..n {
                 for j in i + 1..n {
-                    if rejected.contains(&(pieces[i].id, pieces[j].id)) {
+                    let (a, b) = (pieces[i].id, pieces[j].id);
+                    if rejected.contains(&(a.min(b), a.max(b))) {
                         continue;
                     }
                     let d = dom.delta(geo[j].0, geo[i].0);
@@ -638,7 +639,7 @@ impl Synth<'_> {
                     } else {
                         let (a, b) =
                             (current[i].as_ref().expect("in batch").id, current[j].as_ref().expect("in batch").id);
-                        rejected.insert((a, b));
+                        rejected.insert((a.min(b), a.max(b)));
                     }
                 }
             }
