@@ -349,7 +349,8 @@ fn truth_rotations(n: &crate::Image, t: &crate::Image) -> Vec<Mat3> {
 /// Compression at equal rank before and after alignment, measured in the
 /// original parameterization, with the estimated frames and with the true
 /// ones, and the error of the reparameterization round trip alone.
-fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Frames>) {
+fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Frames>) -> Vec<(f64, f64)> {
+    let mut out = Vec::new();
     let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames).unwrap(), btf);
     eprintln!("{label}: round trip reparameterize -> restore alone: RMSE {trip:.5}");
     let aligned = reparameterize(btf, frames).unwrap();
@@ -365,7 +366,9 @@ fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Fra
             "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}",
             100.0 * (1.0 - after / before)
         );
+        out.push((before, after));
     }
+    out
 }
 
 #[test]
@@ -374,10 +377,14 @@ fn compression_gain_at_equal_rank() {
     let (btf, truth, _) = synth_case();
     let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
     let t = Frames::from_rotations(btf.width(), btf.height(), &truth);
-    compression_table("synthetic", &btf, &frames, Some(&t));
+    // Issue 5: at least 20 % lower at equal rank (measured 49/40/36/20.5 % at ranks 1/2/4/8).
+    for (r, (before, after)) in compression_table("synthetic", &btf, &frames, Some(&t)).into_iter().enumerate() {
+        assert!(after < 0.8 * before, "synthetic, rank {}: {after} against {before}", 1 << r);
+    }
     let (g, gtruth) = gravel_case_with_truth(12);
     let (frames, _) = align_btf(&g, &diag_params()).unwrap();
     let t = Frames::from_rotations(g.width(), g.height(), &gtruth);
+    // Not met on the gravel BTF above rank 2 (see docs/benchmarks.md).
     compression_table("gravel", &g, &frames, Some(&t));
 }
 

@@ -206,8 +206,8 @@ mod tests {
     fn point(w: &Weights, s: &Sampling) -> [f64; 3] {
         let mut p = [0.0; 3];
         for &(i, x) in w {
-            for k in 0..3 {
-                p[k] += x * s.vector(i)[k];
+            for (pk, vk) in p.iter_mut().zip(s.vector(i)) {
+                *pk += x * vk;
             }
         }
         p
