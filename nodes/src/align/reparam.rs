@@ -129,6 +129,8 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
     let (to, from) =
         ((Triangulation::new(views), Triangulation::new(lights)), (Triangulation::new(&lv), Triangulation::new(&ll)));
     let (nv, nl, mv, ml) = (views.len(), lights.len(), lv.len(), ll.len());
+    // Views and lights usually share a sampling: one decode matrix and eigenbasis then.
+    let same = views.directions() == lights.directions();
     let (channels, texels) = (btf.channels(), btf.texels());
     let needed = Btf::bytes_needed(btf.width(), btf.height(), mv, ml, channels);
     if needed > DEFAULT_MEMORY_BUDGET {
@@ -139,10 +141,16 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
         .map(|j| {
             let r = frames.rotation(j);
             let rt = transpose(&r);
-            let (qv, ql) = (interp_matrix(&from.0, views, &rt), interp_matrix(&from.1, lights, &rt));
-            let (pv, pl) = (interp_matrix(&to.0, &lv, &r), interp_matrix(&to.1, &ll, &r));
+            let (qv, pv) = (interp_matrix(&from.0, views, &rt), interp_matrix(&to.0, &lv, &r));
+            let (ql, pl) = if same {
+                (qv.clone(), pv.clone())
+            } else {
+                (interp_matrix(&from.1, lights, &rt), interp_matrix(&to.1, &ll, &r))
+            };
             let mut out = vec![0.0f32; channels * mv * ml];
-            let (Some(ev), Some(el)) = (gram_eigen(&qv), gram_eigen(&ql)) else {
+            let ev = gram_eigen(&qv);
+            let el = if same { ev.clone() } else { gram_eigen(&ql) };
+            let (Some(ev), Some(el)) = (ev, el) else {
                 // No convergence: this texel keeps the direct resampling.
                 for c in 0..channels {
                     let a = &pv * matrix(btf.reflectance(c, j), nv, nl) * pl.transpose();
