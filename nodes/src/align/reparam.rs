@@ -109,8 +109,16 @@ fn gram_eigen(q: &DMatrix<f64>) -> Option<(Vec<f64>, DMatrix<f64>)> {
     (vals.iter().chain(vecs.iter()).all(|x| x.is_finite())).then_some((vals, vecs))
 }
 
+/// A row-major `V x L` reflectance function as a matrix, and back.
 fn matrix(src: &[f32], rows: usize, cols: usize) -> DMatrix<f64> {
     DMatrix::from_fn(rows, cols, |v, l| src[v * cols + l] as f64)
+}
+
+fn put(m: &DMatrix<f64>, dst: &mut [f32]) {
+    let cols = m.ncols();
+    for (k, o) in dst.iter_mut().enumerate() {
+        *o = m[(k / cols, k % cols)] as f32;
+    }
 }
 
 /// The BTF expressed in the texels' local frames, on the
@@ -154,9 +162,7 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
                 // No convergence: this texel keeps the direct resampling.
                 for c in 0..channels {
                     let a = &pv * matrix(btf.reflectance(c, j), nv, nl) * pl.transpose();
-                    for (o, x) in out[c * mv * ml..(c + 1) * mv * ml].iter_mut().zip(a.transpose().iter()) {
-                        *o = *x as f32;
-                    }
+                    put(&a, &mut out[c * mv * ml..(c + 1) * mv * ml]);
                 }
                 return out;
             };
@@ -169,12 +175,7 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
                         cm[(v, l)] /= ev.0[v].max(0.0) * el.0[l].max(0.0) + lambda;
                     }
                 }
-                let a = &ev.1 * cm * el.1.transpose();
-                for v in 0..mv {
-                    for l in 0..ml {
-                        out[c * mv * ml + v * ml + l] = a[(v, l)] as f32;
-                    }
-                }
+                put(&(&ev.1 * cm * el.1.transpose()), &mut out[c * mv * ml..(c + 1) * mv * ml]);
             }
             out
         })
@@ -202,11 +203,7 @@ pub fn restore(aligned: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
             let mut out = vec![0.0f32; channels * nv * nl];
             for c in 0..channels {
                 let b = &qv * matrix(aligned.reflectance(c, j), mv, ml) * ql.transpose();
-                for v in 0..nv {
-                    for l in 0..nl {
-                        out[c * nv * nl + v * nl + l] = b[(v, l)] as f32;
-                    }
-                }
+                put(&b, &mut out[c * nv * nl..(c + 1) * nv * nl]);
             }
             out
         })
