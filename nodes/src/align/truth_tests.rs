@@ -367,6 +367,23 @@ fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Fra
             100.0 * (1.0 - after / before)
         );
         out.push((before, after));
+        // Diagnostic: `kg` components in the measured frame, the rest aligned on the residual.
+        if std::env::var("DIAG_HYBRID").is_ok() {
+            for kg in 1..r {
+                let base = rank_r(btf, kg);
+                let mut resid = btf.clone();
+                resid.data_mut().iter_mut().zip(base.data()).for_each(|(x, b)| *x -= b);
+                let back = restore(&rank_r(&reparameterize(&resid, frames).unwrap(), r - kg), frames).unwrap();
+                let mut sum = base;
+                sum.data_mut().iter_mut().zip(back.data()).for_each(|(x, b)| *x += b);
+                let e = rmse(&sum, btf);
+                eprintln!(
+                    "{label}: rank {r} = {kg} measured + {} aligned: {e:.5} ({:.1}% lower)",
+                    r - kg,
+                    100.0 * (1.0 - e / before)
+                );
+            }
+        }
     }
     out
 }
