@@ -94,7 +94,9 @@ impl Node for CrackFit {
     // 4: markers from maxima of enough dynamics, cells merged and sites
     // refined by synthesis (params `dynamics`, `merge_rounds`,
     // `refine_passes` replace `marker_level`, `min_cell_area`).
-    const VERSION: u32 = 4;
+    // 5: the opposite wedges around points where four cells meet are
+    // joined before the pair merges.
+    const VERSION: u32 = 5;
     const DOC: &'static str = "Fit a crack pattern to a height map (watershed cells, medial-axis polyline sites)";
     const INPUTS: &'static [Port] = &[Port::new("heightmap", &["Image"], "a height map (first channel)")];
     const OUTPUTS: &'static [Port] = &[

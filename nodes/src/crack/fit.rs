@@ -11,8 +11,10 @@
 //! the crossing, parted by real cracks of the crossing site. The watershed
 //! sees every wedge as a cell (at length 2 of the spacing, 23 of 60 cells
 //! split in 2 or 3, all at crossings or near-touching polylines), so no
-//! height-based segmentation alone recovers the sites. Pairs of nearby cells
-//! are merged into one polyline where re-rendering lowers the local error.
+//! height-based segmentation alone recovers the sites. First the opposite
+//! wedges around each point where four cells meet are joined (both pairs
+//! at once or one alone), then pairs of nearby cells are merged into one
+//! polyline, each where re-rendering lowers the local error.
 
 use super::edt::{edt, NONE};
 use super::render::{gaussian_blur, render_spaced, Domain};
@@ -249,7 +251,7 @@ fn pearson(a: &[f32], b: &[f32]) -> f64 {
 /// Medial-axis core of every cell: the texel centres on a ridge of the
 /// distance to the cell border (a local maximum along some axis) at least
 /// `core` times the cell's largest distance, unwrapped around the cell's
-/// deepest texel when periodic. Cells without a core are left out.
+/// deepest texel when periodic. A cell without a core (no texels) gets an empty one.
 fn medial_cores(label: &[u32], cells: usize, dom: &Domain, core: f64) -> Vec<Vec<[f64; 2]>> {
     let (w, h, periodic) = (dom.w, dom.h, dom.periodic);
     let border: Vec<f64> = (0..w * h)
@@ -307,8 +309,58 @@ fn medial_cores(label: &[u32], cells: usize, dom: &Domain, core: f64) -> Vec<Vec
             cores[l as usize].push([px + 0.5, py + 0.5]);
         }
     }
-    cores.retain(|c| !c.is_empty());
     cores
+}
+
+/// Points where four watershed cells meet within a 5 x 5 window: the cells
+/// in angular order about the window centre. A polyline crossed by another
+/// leaves two opposite wedges each, so the wedges 0 and 2 (and 1 and 3) may
+/// be one site. Each set of four is listed once, at its first window in
+/// scan order.
+fn crossings(label: &[u32], dom: &Domain) -> Vec<[u32; 4]> {
+    let (w, h, periodic) = (dom.w as i64, dom.h as i64, dom.periodic);
+    let mut seen = std::collections::HashSet::new();
+    let mut out = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            // (label, sum dx, sum dy, count) of the window's texels.
+            let mut acc: Vec<(u32, f64, f64, f64)> = Vec::with_capacity(5);
+            let mut clipped = false;
+            'win: for dy in -2i64..=2 {
+                for dx in -2i64..=2 {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if !periodic && (nx < 0 || ny < 0 || nx >= w || ny >= h) {
+                        clipped = true;
+                        break 'win;
+                    }
+                    let l = label[(ny.rem_euclid(h) * w + nx.rem_euclid(w)) as usize];
+                    if l == NONE {
+                        continue;
+                    }
+                    if let Some(a) = acc.iter_mut().find(|a| a.0 == l) {
+                        a.1 += dx as f64;
+                        a.2 += dy as f64;
+                        a.3 += 1.0;
+                    } else if acc.len() < 5 {
+                        acc.push((l, dx as f64, dy as f64, 1.0));
+                    } else {
+                        break 'win;
+                    }
+                }
+            }
+            if clipped || acc.len() != 4 {
+                continue;
+            }
+            let mut key: Vec<u32> = acc.iter().map(|a| a.0).collect();
+            key.sort_unstable();
+            if !seen.insert(key) {
+                continue;
+            }
+            acc.sort_by(|a, b| (a.2 / a.3).atan2(a.1 / a.3).total_cmp(&(b.2 / b.3).atan2(b.1 / b.3)));
+            out.push([acc[0].0, acc[1].0, acc[2].0, acc[3].0]);
+        }
+    }
+    out
 }
 
 /// The site of a medial-axis core: its polyline scaled by `k` about its
@@ -516,17 +568,118 @@ impl Synth<'_> {
     /// Two pieces as one: the union of their cores (the second shifted to
     /// the first's periodic image) and its site.
     fn merged(&self, a: &Piece, b: &Piece, k: f64, id: usize) -> Piece {
+        let core = self.union(&a.core, &b.core);
+        let site = site_from(&core, self.segments, k, &self.dom);
+        Piece { id, core, site }
+    }
+
+    /// The union of two cores, the second shifted to the first's periodic image.
+    fn union(&self, a: &[[f64; 2]], b: &[[f64; 2]]) -> Vec<[f64; 2]> {
         let mean = |c: &[[f64; 2]]| {
             let n = c.len() as f64;
             c.iter().fold([0.0, 0.0], |s, p| [s[0] + p[0] / n, s[1] + p[1] / n])
         };
-        let (ca, cb) = (mean(&a.core), mean(&b.core));
+        let (ca, cb) = (mean(a), mean(b));
         let d = self.dom.delta(cb, ca);
         let shift = [ca[0] + d[0] - cb[0], ca[1] + d[1] - cb[1]];
-        let mut core = a.core.clone();
-        core.extend(b.core.iter().map(|p| [p[0] + shift[0], p[1] + shift[1]]));
-        let site = site_from(&core, self.segments, k, &self.dom);
-        Piece { id, core, site }
+        let mut core = a.to_vec();
+        core.extend(b.iter().map(|p| [p[0] + shift[0], p[1] + shift[1]]));
+        core
+    }
+
+    /// Joint merging at crossings: for each point where four cells meet
+    /// (`quads`, indices into `cores`), the opposite wedges are joined into
+    /// one polyline each, both pairs at once or either alone, and the
+    /// choice that lowers the squared error over the crossing's
+    /// neighbourhood most is kept. A pair merge alone often fails here: its
+    /// nearest partner is an adjacent wedge of the other site, and one
+    /// opposite pair joined while the other stays split renders poorly.
+    /// Batched as in [`Synth::merge`]; each cell takes part in one crossing.
+    fn join_crossings(
+        &self,
+        cores: Vec<Vec<[f64; 2]>>,
+        quads: &[[usize; 4]],
+        (k, width, amount): (f64, f64, f64),
+    ) -> Result<Vec<Vec<[f64; 2]>>, CrackError> {
+        let dom = self.dom;
+        let n = cores.len();
+        let spacing = ((dom.w * dom.h) as f64 / n.max(1) as f64).sqrt();
+        let sites: Vec<Site> = cores.iter().map(|c| site_from(c, self.segments, k, &dom)).collect();
+        let mut gone = vec![false; n];
+        let mut added: Vec<Vec<[f64; 2]>> = Vec::new();
+        let render_with = |gone: &[bool], added: &[Vec<[f64; 2]>], skip: &[usize], extra: &[&Vec<[f64; 2]>]| {
+            let all: Vec<Site> = (0..n)
+                .filter(|&i| !gone[i] && !skip.contains(&i))
+                .map(|i| sites[i].clone())
+                .chain(added.iter().chain(extra.iter().copied()).map(|c| site_from(c, self.segments, k, &dom)))
+                .collect();
+            self.render(&all, width, Some(spacing))
+        };
+        let mut base = render_with(&gone, &added, &[], &[])?;
+        let mut pending: Vec<[usize; 4]> = quads.to_vec();
+        while !pending.is_empty() {
+            let mut batch: Vec<([usize; 4], [Vec<[f64; 2]>; 2], Region)> = Vec::new();
+            let mut rest = Vec::new();
+            for q in pending.drain(..) {
+                if q.iter().any(|&i| gone[i]) {
+                    continue;
+                }
+                if batch.iter().any(|b| b.0.iter().any(|i| q.contains(i))) {
+                    rest.push(q);
+                    continue;
+                }
+                let m = [self.union(&cores[q[0]], &cores[q[2]]), self.union(&cores[q[1]], &cores[q[3]])];
+                let both: Vec<[f64; 2]> = self.union(&m[0], &m[1]);
+                let region = Region::around(&Site::new(0, both), spacing, &dom);
+                if batch.iter().any(|b| b.2.overlaps(&region, &dom)) {
+                    rest.push(q);
+                    continue;
+                }
+                batch.push((q, m, region));
+            }
+            pending = rest;
+            if batch.is_empty() {
+                break;
+            }
+            // Options: both pairs joined, only 0-2, only 1-3.
+            let mut trials = Vec::with_capacity(3);
+            for opt in 0..3 {
+                let mut skip = Vec::new();
+                let mut extra = Vec::new();
+                for (q, m, _) in &batch {
+                    if opt != 2 {
+                        skip.extend([q[0], q[2]]);
+                        extra.push(&m[0]);
+                    }
+                    if opt != 1 {
+                        skip.extend([q[1], q[3]]);
+                        extra.push(&m[1]);
+                    }
+                }
+                trials.push(render_with(&gone, &added, &skip, &extra)?);
+            }
+            for (q, m, region) in batch {
+                let before = region.sse(self.observed, base.data(), amount, &dom);
+                let errs: Vec<f64> = trials.iter().map(|t| region.sse(self.observed, t.data(), amount, &dom)).collect();
+                let (opt, &err) = errs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).expect("three options");
+                if err >= before {
+                    continue;
+                }
+                let [m02, m13] = m;
+                if opt != 2 {
+                    gone[q[0]] = true;
+                    gone[q[2]] = true;
+                    added.push(m02);
+                }
+                if opt != 1 {
+                    gone[q[1]] = true;
+                    gone[q[3]] = true;
+                    added.push(m13);
+                }
+                region.copy(trials[opt].data(), base.data_mut(), &dom);
+            }
+        }
+        Ok(cores.into_iter().zip(gone).filter(|(_, g)| !g).map(|(c, _)| c).chain(added).collect())
     }
 
     /// Merging by synthesis. Each round lists the pairs of pieces whose
@@ -746,12 +899,27 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
     let (markers, cells) = dynamics_markers(&smooth, w, h, periodic, p.dynamics as f32 * (hi - lo));
     let elevation: Vec<f32> = smooth.iter().map(|&v| -v).collect();
     let label = watershed(&elevation, w, h, &markers, periodic);
-    let mut cores = medial_cores(&label, cells, &dom, p.core);
+    let by_label = medial_cores(&label, cells, &dom, p.core);
+    // Core index of every label (cells without a core are left out).
+    let mut index = vec![usize::MAX; by_label.len()];
+    let mut cores = Vec::with_capacity(by_label.len());
+    for (l, c) in by_label.into_iter().enumerate() {
+        if !c.is_empty() {
+            index[l] = cores.len();
+            cores.push(c);
+        }
+    }
     params.max_sites = params.max_sites.max(cores.len());
 
     let synth = Synth { dom, segments: p.segments, observed: &observed, params: params.clone() };
     let first = synth.search(&cores)?;
     if p.merge_rounds > 0 {
+        let quads: Vec<[usize; 4]> = crossings(&label, &dom)
+            .into_iter()
+            .map(|q| q.map(|l| index[l as usize]))
+            .filter(|q| q.iter().all(|&i| i != usize::MAX))
+            .collect();
+        cores = synth.join_crossings(cores, &quads, first)?;
         cores = synth.merge(cores, first, p.merge_rounds)?;
     }
     let (k, width, amount) = synth.search(&cores)?;
@@ -859,9 +1027,10 @@ mod tests {
     #[test]
     fn polylines_twice_the_spacing_are_fitted_short_of_the_target() {
         // Length 2: most polylines cross one or more neighbours and the
-        // watershed finds 96 cells for 60 sites; merging and refinement
-        // recover the count but correlate about 0.7 (0.44 before them), short
-        // of the 0.8.
+        // watershed finds 96 cells for 60 sites; joining at crossings,
+        // merging and refinement recover the count (56, 55, 64 for seeds 3,
+        // 7, 9) but correlate about 0.7 (0.44 before them), short of the
+        // issue's 0.8.
         let (c, n) = round_trip(3, true, 2.0);
         assert!(c >= 0.65, "correlation {c}");
         assert!((n as f64 - 60.0).abs() <= 6.0, "{n} sites for 60");
@@ -884,6 +1053,29 @@ mod tests {
         let (a, b) = (run(1), run(2));
         assert_eq!(a, b);
         assert!(a.pattern.sites.len() >= 2, "{} sites", a.pattern.sites.len());
+    }
+
+    #[test]
+    fn four_quadrant_cells_meet_at_one_crossing_in_angular_order() {
+        // Quadrants labelled 0 (x < 6, y < 6), 1 (right top), 2 (left
+        // bottom), 3 (right bottom) of a 12 x 12 grid, one texel unlabelled.
+        let (w, h) = (12, 12);
+        let mut label: Vec<u32> = (0..w * h).map(|j| (j % w >= 6) as u32 + 2 * (j / w >= 6) as u32).collect();
+        label[0] = NONE;
+        let dom = Domain { w, h, periodic: false };
+        let q = crossings(&label, &dom);
+        assert_eq!(q.len(), 1, "{q:?}");
+        // Opposite quadrants sit two apart in the order.
+        let q = q[0];
+        let pos = |l: u32| q.iter().position(|&v| v == l).unwrap();
+        assert_eq!((pos(0) as i64 - pos(3) as i64).abs(), 2, "{q:?}");
+        assert_eq!((pos(1) as i64 - pos(2) as i64).abs(), 2, "{q:?}");
+        // Periodic: the grid edges are crossings too (x 0 | 11, y 0 | 11).
+        let q = crossings(&label, &Domain { periodic: true, ..dom });
+        assert_eq!(q.len(), 1, "the same four cells are listed once");
+        // Three cells only: no crossing.
+        let three: Vec<u32> = label.iter().map(|&l| if l == 3 { 2 } else { l }).collect();
+        assert!(crossings(&three, &dom).is_empty());
     }
 
     #[test]
