@@ -514,6 +514,9 @@ const MOVES: [Move; 16] = [
 /// many mean spacings (a moved site changes its cell and the cracks around it).
 const REFINE_MARGIN: f64 = 0.6;
 
+/// The medial-axis core of a cell: texel centres (unwrapped).
+type Core = Vec<[f64; 2]>;
+
 /// A fitted cell during merging: its medial-axis core and its site.
 struct Piece {
     id: usize,
@@ -618,7 +621,7 @@ impl Synth<'_> {
         let mut base = render_with(&gone, &added, &[], &[])?;
         let mut pending: Vec<[usize; 4]> = quads.to_vec();
         while !pending.is_empty() {
-            let mut batch: Vec<([usize; 4], [Vec<[f64; 2]>; 2], Region)> = Vec::new();
+            let mut batch: Vec<([usize; 4], [Core; 2], Region)> = Vec::new();
             let mut rest = Vec::new();
             for q in pending.drain(..) {
                 if q.iter().any(|&i| gone[i]) {
