@@ -312,7 +312,13 @@ fn medial_cores(label: &[u32], cells: usize, dom: &Domain, core: f64) -> Vec<Vec
     cores
 }
 
-/// Points where four watershed cells meet within a 5 x 5 window: the cells
+/// Half the window of [`crossings`], texels. The watershed rarely meets four
+/// cells in one texel; a crossing is two triple junctions close together
+/// (at length 2 of the spacing, 7 x 7 fits 0.74 against 0.72 for 5 x 5 and
+/// 9 x 9).
+const CROSSING_RADIUS: i64 = 3;
+
+/// Points where four watershed cells meet within a 7 x 7 window: the cells
 /// in angular order about the window centre. A polyline crossed by another
 /// leaves two opposite wedges each, so the wedges 0 and 2 (and 1 and 3) may
 /// be one site. Each set of four is listed once, at its first window in
@@ -326,8 +332,8 @@ fn crossings(label: &[u32], dom: &Domain) -> Vec<[u32; 4]> {
             // (label, sum dx, sum dy, count) of the window's texels.
             let mut acc: Vec<(u32, f64, f64, f64)> = Vec::with_capacity(5);
             let mut clipped = false;
-            'win: for dy in -2i64..=2 {
-                for dx in -2i64..=2 {
+            'win: for dy in -CROSSING_RADIUS..=CROSSING_RADIUS {
+                for dx in -CROSSING_RADIUS..=CROSSING_RADIUS {
                     let (nx, ny) = (x + dx, y + dy);
                     if !periodic && (nx < 0 || ny < 0 || nx >= w || ny >= h) {
                         clipped = true;
@@ -1031,11 +1037,11 @@ mod tests {
     fn polylines_twice_the_spacing_are_fitted_short_of_the_target() {
         // Length 2: most polylines cross one or more neighbours and the
         // watershed finds 96 cells for 60 sites; joining at crossings,
-        // merging and refinement recover the count (56, 55, 64 for seeds 3,
-        // 7, 9) but correlate about 0.7 (0.44 before them), short of the
+        // merging and refinement recover the count (63, 57, 63 for seeds 3,
+        // 7, 9) but correlate about 0.73 (0.44 before them), short of the
         // issue's 0.8.
         let (c, n) = round_trip(3, true, 2.0);
-        assert!(c >= 0.65, "correlation {c}");
+        assert!(c >= 0.7, "correlation {c}");
         assert!((n as f64 - 60.0).abs() <= 6.0, "{n} sites for 60");
     }
 
@@ -1060,10 +1066,10 @@ mod tests {
 
     #[test]
     fn four_quadrant_cells_meet_at_one_crossing_in_angular_order() {
-        // Quadrants labelled 0 (x < 6, y < 6), 1 (right top), 2 (left
-        // bottom), 3 (right bottom) of a 12 x 12 grid, one texel unlabelled.
-        let (w, h) = (12, 12);
-        let mut label: Vec<u32> = (0..w * h).map(|j| (j % w >= 6) as u32 + 2 * (j / w >= 6) as u32).collect();
+        // Quadrants labelled 0 (x < 8, y < 8), 1 (right top), 2 (left
+        // bottom), 3 (right bottom) of a 16 x 16 grid, one texel unlabelled.
+        let (w, h) = (16, 16);
+        let mut label: Vec<u32> = (0..w * h).map(|j| (j % w >= 8) as u32 + 2 * (j / w >= 8) as u32).collect();
         label[0] = NONE;
         let dom = Domain { w, h, periodic: false };
         let q = crossings(&label, &dom);
@@ -1073,7 +1079,7 @@ mod tests {
         let pos = |l: u32| q.iter().position(|&v| v == l).unwrap();
         assert_eq!((pos(0) as i64 - pos(3) as i64).abs(), 2, "{q:?}");
         assert_eq!((pos(1) as i64 - pos(2) as i64).abs(), 2, "{q:?}");
-        // Periodic: the grid edges are crossings too (x 0 | 11, y 0 | 11).
+        // Periodic: the grid edges are crossings too (x 0 | 15, y 0 | 15).
         let q = crossings(&label, &Domain { periodic: true, ..dom });
         assert_eq!(q.len(), 1, "the same four cells are listed once");
         // Three cells only: no crossing.
