@@ -105,9 +105,12 @@ impl Node for Unalign {
 
     fn run(_: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
         let started = Instant::now();
-        let aligned = Btf::from_source(source(ctx, "btf")?, DEFAULT_MEMORY_BUDGET)?;
-        let out = restore(&aligned, ctx.input::<Frames>("frames")?)?;
-        drop(aligned);
+        let frames = ctx.input::<Frames>("frames")?;
+        // A dense input is read in place; a factorization is decoded once.
+        let out = match ctx.input::<Btf>("btf") {
+            Ok(dense) => restore(dense, frames)?,
+            Err(_) => restore(&Btf::from_source(source(ctx, "btf")?, DEFAULT_MEMORY_BUDGET)?, frames)?,
+        };
         let mut m = Metrics::new();
         m.set("restore_seconds", started.elapsed().as_secs_f64());
         if let Some(r) = ctx.input_opt::<Btf>("reference")? {

@@ -489,6 +489,27 @@ impl Dfmf {
         }
     }
 
+    /// Accumulators `accs[ci * stride + slot]` of `m <= 16` texels into
+    /// pixel-order `out`: a plain interleave for RGB files without the cosine
+    /// flag, else the colour model channel by channel (RGB, log RGB) or on all
+    /// three at once.
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    fn emit(&self, isa: Isa, accs: &[Lanes], slot: usize, stride: usize, m: usize, l: usize, out: &mut [f32]) {
+        let (p, c) = (&self.parts, self.channels());
+        if p.color_model == ColorModel::Rgb && !p.meta.cosine {
+            panels::interleave(isa, accs, slot, stride, c, m, out);
+        } else if matches!(p.color_model, ColorModel::Rgb | ColorModel::LogRgb) {
+            for ci in 0..c {
+                let mut d = [accs[ci * stride + slot].map(|x| x as f64)];
+                self.finish(l, &mut d, m, out, c, ci);
+            }
+        } else {
+            let mut d = [0, 1, 2].map(|ci| accs[ci * stride + slot].map(|x| x as f64));
+            self.finish(l, &mut d, m, out, c, 0);
+        }
+    }
+
     /// True when every channel has panels (f16 and f32 files): the fast paths.
     fn paneled(&self) -> bool {
         self.panels.iter().all(Option::is_some)
@@ -516,9 +537,6 @@ impl Dfmf {
         const Q: usize = 4;
         let c = self.channels();
         let n = out.len() / c;
-        let p = &self.parts;
-        let plain = p.color_model == ColorModel::Rgb && !p.meta.cosine;
-        let elementwise = matches!(p.color_model, ColorModel::Rgb | ColorModel::LogRgb);
         // accs[ci * Q + q]: channel ci of the q-th panel of a step
         let mut stack = [[0f32; LANES]; 4 * Q];
         let mut heap = Vec::new();
@@ -545,17 +563,7 @@ impl Dfmf {
                 let m = LANES.min(texels - qi * LANES);
                 let t0 = s0 + qi * LANES;
                 let out = &mut out[t0 * c..(t0 + m) * c];
-                if plain {
-                    panels::interleave(isa, accs, qi, Q, c, m, out);
-                } else if elementwise {
-                    for ci in 0..c {
-                        let mut d = [accs[ci * Q + qi].map(|x| x as f64)];
-                        self.finish(l, &mut d, m, out, c, ci);
-                    }
-                } else {
-                    let mut d = [0, 1, 2].map(|ci| accs[ci * Q + qi].map(|x| x as f64));
-                    self.finish(l, &mut d, m, out, c, 0);
-                }
+                self.emit(isa, accs, qi, Q, m, l, out);
             }
         }
     }
@@ -600,8 +608,6 @@ impl Dfmf {
             }
         }
         let p = &self.parts;
-        let plain = p.color_model == ColorModel::Rgb && !p.meta.cosine;
-        let elementwise = matches!(p.color_model, ColorModel::Rgb | ColorModel::LogRgb);
         let ks: Vec<usize> = p.channels.iter().map(|ch| ch.k).collect();
         const B: usize = panels::BATCH;
         // per channel and block of B images, the transposed U rows
@@ -639,17 +645,7 @@ impl Dfmf {
                     for i in 0..bn {
                         let out = &mut parts[b0 + i][q * LANES * c..(q * LANES + m) * c];
                         let l = pairs[b0 + i].1;
-                        if plain {
-                            panels::interleave(isa, accs, i, B, c, m, out);
-                        } else if elementwise {
-                            for ci in 0..c {
-                                let mut d = [accs[ci * B + i].map(|x| x as f64)];
-                                self.finish(l, &mut d, m, out, c, ci);
-                            }
-                        } else {
-                            let mut d = [0, 1, 2].map(|ci| accs[ci * B + i].map(|x| x as f64));
-                            self.finish(l, &mut d, m, out, c, 0);
-                        }
+                        self.emit(isa, accs, i, B, m, l, out);
                     }
                 }
             }
