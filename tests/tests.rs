@@ -200,6 +200,16 @@ fn align_compression_maps_back_to_the_measured_directions_identically_on_one_and
         let m = |node: &str, k: &str| r.node(node).unwrap().metrics.as_ref().unwrap()[k];
         let trip = m("trip", "rms_error");
         let rank1 = m("measured/fit[rank=1]", "rms_error");
+        for rank in [1, 2, 4, 8] {
+            let (fit, back) = (format!("fitted/fit[rank={rank}]"), format!("fitted/back[rank={rank}]"));
+            let (refined, svd) = (m(&fit, "rms_error"), m(&fit, "rms_error_svd"));
+            assert_eq!(refined, m(&back, "rms_error"), "Unalign decodes what FactorizeAligned measured");
+            assert!(refined <= svd * 1.001, "rank {rank}: refined {refined} against the SVD's {svd}");
+            eprintln!(
+                "rank {rank}: measured {}, aligned SVD {svd}, fitted {refined}",
+                m(&format!("measured/fit[rank={rank}]"), "rms_error")
+            );
+        }
         eprintln!("round trip {trip}, rank 1 before alignment {rank1}");
         assert!(trip < 0.2 * rank1, "round trip {trip} against rank-1 error {rank1}");
         tables.push(std::fs::read(out.join("align-compression.csv")).unwrap());
@@ -207,4 +217,5 @@ fn align_compression_maps_back_to_the_measured_directions_identically_on_one_and
     assert!(tables[0] == tables[1], "the exact table differs between 1 and 2 threads");
     let csv = String::from_utf8(tables.pop().unwrap()).unwrap();
     assert_eq!(csv.lines().filter(|l| l.starts_with("aligned/back")).count(), 4, "{csv}");
+    assert_eq!(csv.lines().filter(|l| l.starts_with("fitted/back")).count(), 4, "{csv}");
 }

@@ -1,15 +1,21 @@
 //! Nodes `Height` (photometric stereo, integration, derived features),
 //! `Align` (data-driven local frames, dissertation ch. 5) and `Unalign`
-//! (an aligned BTF, or its factorization, back in the measured directions).
+//! (an aligned BTF, or its factorization, back in the measured directions),
+//! `FactorizeAligned` (a global factorization in the local frames fitted
+//! through that decode).
 
 use super::analogy::NoParams;
 use super::common::{source, BTF_TYPES};
+use crate::align::decode_fit::{factorize_through_frames, DecodeFitParams};
 use crate::align::{align_btf, reparameterize, restore, AlignParams, Frames};
 use crate::btf::DEFAULT_MEMORY_BUDGET;
+use crate::decorrelate::ColourModel;
 use crate::factorize::dense_errors;
 use crate::height::{height_features, HeightParams};
+use crate::linalg::Solver;
 use crate::Btf;
 use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port};
+use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
 pub struct Height;
@@ -118,6 +124,80 @@ impl Node for Unalign {
             m.set("rmse", rmse).set("rms_error", rms).set("psnr_db", psnr);
         }
         ctx.output("btf", out);
+        ctx.output("metrics", m);
+        Ok(())
+    }
+}
+
+pub struct FactorizeAligned;
+
+/// Recipe parameters, e.g. `FactorizeAligned(btf: "b", frames: "align.frames", rank: 8)`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FactorizeAlignedParams {
+    /// Components besides the mean, as `Factorize`'s `Global(rank: Fixed(n))`.
+    pub rank: usize,
+    /// Colour decorrelation, fitted on the measured BTF. Default `Pca`.
+    #[serde(default = "pca")]
+    pub colour: ColourModel,
+    /// Solver of the initial SVD.
+    #[serde(default)]
+    pub solver: Solver,
+    #[serde(default)]
+    pub seed: u64,
+    /// Iterations of the refinement through the decode.
+    #[serde(default)]
+    pub fit: DecodeFitParams,
+}
+
+fn pca() -> ColourModel {
+    ColourModel::Pca
+}
+
+impl Node for FactorizeAligned {
+    const KIND: &'static str = "FactorizeAligned";
+    const VERSION: u32 = 1;
+    const DOC: &'static str =
+        "Global factorization of a BTF in its local frames, fitted so that its decode through Unalign is closest";
+    const INPUTS: &'static [Port] = &[
+        Port::new("btf", &["Btf"], "the measured BTF (the one Align aligned)"),
+        Port::new("frames", &["Frames"], "Align's frames"),
+    ];
+    const OUTPUTS: &'static [Port] = &[
+        Port::new("factorized", &["Factorized"], "the factorization on the local samplings (decode with Unalign)"),
+        Port::new(
+            "metrics",
+            &["Metrics"],
+            "rmse, rms_error, psnr_db in the measured directions (also *_svd before the refinement), stored_bytes, compression_ratio, fit and refine seconds",
+        ),
+    ];
+    type Params = FactorizeAlignedParams;
+
+    fn check(p: &Self::Params) -> Result<(), ParamError> {
+        if p.fit.cg_iterations == 0 {
+            return Err(ParamError::field("fit", "cg_iterations must be at least 1"));
+        }
+        Ok(())
+    }
+
+    fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let btf = ctx.input::<Btf>("btf")?;
+        let frames = ctx.input::<Frames>("frames")?;
+        let started = Instant::now();
+        let t = factorize_through_frames(btf, frames, p.colour, p.rank, p.solver, p.seed, &p.fit)?;
+        let fit_seconds = started.elapsed().as_secs_f64();
+        let mut m = Metrics::new();
+        for (f, suffix) in [(&t.initial, "_svd"), (&t.refined, "")] {
+            let back = restore(&Btf::from_source(f, DEFAULT_MEMORY_BUDGET)?, frames)?;
+            let (rmse, rms, psnr) = dense_errors(btf, &back)?;
+            m.set(&format!("rmse{suffix}"), rmse).set(&format!("rms_error{suffix}"), rms);
+            m.set(&format!("psnr_db{suffix}"), psnr);
+        }
+        let raw = (btf.texels() * btf.angular() * btf.channels() * 2) as f64;
+        let stored = t.refined.stored_bytes() as f64;
+        m.set("stored_bytes", stored).set("raw_half_bytes", raw).set("compression_ratio", raw / stored);
+        m.set("fit_seconds", fit_seconds);
+        ctx.output("factorized", t.refined);
         ctx.output("metrics", m);
         Ok(())
     }

@@ -42,6 +42,7 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register::<features::Height>();
     reg.register::<features::Align>();
     reg.register::<features::Unalign>();
+    reg.register::<features::FactorizeAligned>();
     reg.register::<experiment::Report>();
     reg.register::<experiment::Assert>();
     reg.register::<crack::Crack>();

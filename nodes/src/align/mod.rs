@@ -19,6 +19,7 @@
 //! with `center` the weighted mean frame of each cluster is the identity.
 
 pub mod correlate;
+pub mod decode_fit;
 pub mod factor;
 pub mod frames;
 pub mod polish;

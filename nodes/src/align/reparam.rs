@@ -77,15 +77,49 @@ fn check(width: usize, height: usize, frames: &Frames) -> Result<(), AlignError>
     Ok(())
 }
 
+/// Row-sparse interpolation: row `k` reads `tri` at `r points[k]`, a few
+/// weighted samples (three inside a triangle).
+#[derive(Clone, Debug)]
+pub(crate) struct Interp {
+    pub cols: usize,
+    offsets: Vec<u32>,
+    entries: Vec<(u32, f64)>,
+}
+
+impl Interp {
+    pub fn new(tri: &Triangulation, points: &Sampling, r: &Mat3) -> Self {
+        let mut offsets = vec![0u32];
+        let mut entries = Vec::with_capacity(3 * points.len());
+        for v in points.vectors() {
+            entries.extend(tri.weights(mat_vec(r, *v)).into_iter().map(|(i, x)| (i as u32, x)));
+            offsets.push(entries.len() as u32);
+        }
+        Interp { cols: tri.sampling().len(), offsets, entries }
+    }
+
+    pub fn rows(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    #[inline]
+    pub fn row(&self, k: usize) -> &[(u32, f64)] {
+        &self.entries[self.offsets[k] as usize..self.offsets[k + 1] as usize]
+    }
+
+    fn dense(&self) -> DMatrix<f64> {
+        let mut m = DMatrix::zeros(self.rows(), self.cols);
+        for k in 0..self.rows() {
+            for &(i, x) in self.row(k) {
+                m[(k, i as usize)] += x;
+            }
+        }
+        m
+    }
+}
+
 /// `rows x cols` matrix whose row `k` interpolates `tri` at `r points[k]`.
 fn interp_matrix(tri: &Triangulation, points: &Sampling, r: &Mat3) -> DMatrix<f64> {
-    let mut m = DMatrix::zeros(points.len(), tri.sampling().len());
-    for (k, v) in points.vectors().iter().enumerate() {
-        for (i, x) in tri.weights(mat_vec(r, *v)) {
-            m[(k, i)] += x;
-        }
-    }
-    m
+    Interp::new(tri, points, r).dense()
 }
 
 /// Scatters per-texel `C x A` blocks into channel-major storage.

@@ -346,6 +346,52 @@ fn truth_rotations(n: &crate::Image, t: &crate::Image) -> Vec<Mat3> {
     frames
 }
 
+/// Rank-`r` SVD factors of every channel of `btf` (`U S`, `V`).
+fn svd_factors(btf: &Btf, r: usize) -> Vec<super::decode_fit::ChannelFactors> {
+    let (t, a) = (btf.texels(), btf.angular());
+    (0..btf.channels())
+        .map(|c| {
+            let m = nalgebra::DMatrix::from_fn(t, a, |i, j| btf.channel(c)[i * a + j] as f64);
+            let svd = m.svd(true, true);
+            let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+            let mut order: Vec<usize> = (0..svd.singular_values.len()).collect();
+            order.sort_by(|&i, &j| svd.singular_values[j].total_cmp(&svd.singular_values[i]));
+            let k = r.min(order.len());
+            let spatial = (0..t)
+                .flat_map(|i| order[..k].iter().map(move |&q| (i, q)))
+                .map(|(i, q)| u[(i, q)] * svd.singular_values[q])
+                .collect();
+            let angular =
+                (0..a).flat_map(|j| order[..k].iter().map(move |&q| (j, q))).map(|(j, q)| vt[(q, j)]).collect();
+            super::decode_fit::ChannelFactors { k, spatial, angular }
+        })
+        .collect()
+}
+
+/// RMSE in the measured directions of the rank-`r` factorization of
+/// `aligned` refined through the decode.
+fn fitted_through_decode(btf: &Btf, frames: &Frames, aligned: &Btf, r: usize) -> f64 {
+    use super::decode_fit::{fit_through_decode, DecodeFitParams};
+    let env = |k: &str| std::env::var(k).ok().and_then(|x| x.parse::<f64>().ok());
+    let p = DecodeFitParams {
+        iterations: env("DIAG_ALS").map_or(6, |x| x as usize),
+        cg_iterations: env("DIAG_CG").map_or(8, |x| x as usize),
+    };
+    let fits =
+        fit_through_decode(btf, frames, (aligned.views(), aligned.lights()), svd_factors(aligned, r), &p).unwrap();
+    let mut dec = aligned.clone();
+    for (c, f) in fits.iter().enumerate() {
+        eprintln!("  channel {c}: rms {:?}", f.rms.iter().map(|x| format!("{x:.5}")).collect::<Vec<_>>());
+        let (k, m) = (f.factors.k, aligned.angular());
+        for (i, row) in dec.channel_mut(c).chunks_mut(m).enumerate() {
+            for (j, x) in row.iter_mut().enumerate() {
+                *x = (0..k).map(|t| f.factors.spatial[i * k + t] * f.factors.angular[j * k + t]).sum::<f64>() as f32;
+            }
+        }
+    }
+    rmse(&restore(&dec, frames).unwrap(), btf)
+}
+
 /// Compression at equal rank before and after alignment, measured in the
 /// original parameterization, with the estimated frames and with the true
 /// ones, and the error of the reparameterization round trip alone.
@@ -362,11 +408,13 @@ fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Fra
             .as_ref()
             .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t).unwrap(), btf)))
             .unwrap_or_default();
+        let fitted = fitted_through_decode(btf, frames, &aligned, r);
         eprintln!(
-            "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}",
-            100.0 * (1.0 - after / before)
+            "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}; fitted through the decode {fitted:.5} ({:.1}% lower)",
+            100.0 * (1.0 - after / before),
+            100.0 * (1.0 - fitted / before)
         );
-        out.push((before, after));
+        out.push((before, fitted));
         // Diagnostic: `kg` components in the measured frame, the rest aligned on the residual.
         if std::env::var("DIAG_HYBRID").is_ok() {
             for kg in 1..r {

@@ -104,6 +104,19 @@ pub fn local_indices(labels: &[u32], clusters: usize) -> Vec<u32> {
 }
 
 impl ChannelBlocks {
+    /// The 1 x 1 partition (a global factorization) holding `block`.
+    pub fn whole(block: Block) -> Self {
+        let (n, m) = (block.rows, block.cols);
+        ChannelBlocks {
+            row_clusters: 1,
+            col_clusters: 1,
+            row_label: vec![0; n],
+            row_local: (0..n as u32).collect(),
+            col_label: vec![0; m],
+            col_local: (0..m as u32).collect(),
+            blocks: vec![block],
+        }
+    }
     fn stored_bytes(&self) -> u64 {
         let idx = |clusters: usize, n: usize| if clusters > 1 { 2 * n as u64 } else { 0 };
         self.blocks.iter().map(Block::stored_bytes).sum::<u64>()

@@ -195,18 +195,7 @@ pub fn global_from_svd(
     channels: &[(crate::linalg::Truncated, Vec<f64>)],
 ) -> Factorized {
     let (n, m) = (width * height, views.len() * lights.len());
-    let chans = channels
-        .iter()
-        .map(|(t, mean)| ChannelBlocks {
-            row_clusters: 1,
-            col_clusters: 1,
-            row_label: vec![0; n],
-            row_local: (0..n as u32).collect(),
-            col_label: vec![0; m],
-            col_local: (0..m as u32).collect(),
-            blocks: vec![block_from_svd(n, m, t, mean)],
-        })
-        .collect();
+    let chans = channels.iter().map(|(t, mean)| ChannelBlocks::whole(block_from_svd(n, m, t, mean))).collect();
     Factorized { width, height, views, lights, transform, method: "global".into(), repr: Repr::Blocks(chans) }
 }
 
