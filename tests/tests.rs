@@ -210,6 +210,14 @@ fn align_compression_maps_back_to_the_measured_directions_identically_on_one_and
                 m(&format!("measured/fit[rank={rank}]"), "rms_error")
             );
         }
+        for (rank, measured) in [(2, 1), (4, 2), (8, 4)] {
+            let point = format!("[rank={rank},measured={measured}]");
+            let (fit, back) = (format!("hybrid/fit{point}"), format!("hybrid/back{point}"));
+            let (refined, svd) = (m(&fit, "rms_error"), m(&fit, "rms_error_svd"));
+            assert_eq!(refined, m(&back, "rms_error"), "Unalign with the base decodes what FactorizeAligned measured");
+            assert!(refined <= svd * 1.001, "hybrid rank {rank}: refined {refined} against the SVD's {svd}");
+            eprintln!("rank {rank}: {measured} components in the measured frame: {refined}");
+        }
         eprintln!("round trip {trip}, rank 1 before alignment {rank1}");
         assert!(trip < 0.2 * rank1, "round trip {trip} against rank-1 error {rank1}");
         tables.push(std::fs::read(out.join("align-compression.csv")).unwrap());

@@ -7,7 +7,7 @@
 use super::analogy::NoParams;
 use super::common::{source, BTF_TYPES};
 use crate::align::decode_fit::{factorize_through_frames, DecodeFitParams};
-use crate::align::{align_btf, reparameterize, restore, AlignParams, Frames};
+use crate::align::{add_base, align_btf, reparameterize, restore, AlignParams, Frames};
 use crate::btf::DEFAULT_MEMORY_BUDGET;
 use crate::decorrelate::ColourModel;
 use crate::factorize::dense_errors;
@@ -102,6 +102,7 @@ impl Node for Unalign {
         Port::new("btf", BTF_TYPES, "Align's aligned BTF, or a factorization of it"),
         Port::new("frames", &["Frames"], "Align's frames"),
         Port::new("reference", &["Btf"], "the BTF that was aligned: adds the errors against it").optional(),
+        Port::new("base", BTF_TYPES, "FactorizeAligned's components in the measured frame: added").optional(),
     ];
     const OUTPUTS: &'static [Port] = &[
         Port::new("btf", &["Btf"], "the BTF in the measured directions"),
@@ -113,10 +114,13 @@ impl Node for Unalign {
         let started = Instant::now();
         let frames = ctx.input::<Frames>("frames")?;
         // A dense input is read in place; a factorization is decoded once.
-        let out = match ctx.input::<Btf>("btf") {
+        let mut out = match ctx.input::<Btf>("btf") {
             Ok(dense) => restore(dense, frames)?,
             Err(_) => restore(&Btf::from_source(source(ctx, "btf")?, DEFAULT_MEMORY_BUDGET)?, frames)?,
         };
+        if ctx.value("base").is_some() {
+            add_base(&mut out, &Btf::from_source(source(ctx, "base")?, DEFAULT_MEMORY_BUDGET)?)?;
+        }
         let mut m = Metrics::new();
         m.set("restore_seconds", started.elapsed().as_secs_f64());
         if let Some(r) = ctx.input_opt::<Btf>("reference")? {
@@ -137,6 +141,10 @@ pub struct FactorizeAligned;
 pub struct FactorizeAlignedParams {
     /// Components besides the mean, as `Factorize`'s `Global(rank: Fixed(n))`.
     pub rank: usize,
+    /// How many of the `rank + 1` components stay in the measured frame
+    /// (output `base`, added back by `Unalign`). Default 0.
+    #[serde(default)]
+    pub measured_rank: usize,
     /// Colour decorrelation, fitted on the measured BTF. Default `Pca`.
     #[serde(default = "pca")]
     pub colour: ColourModel,
@@ -156,7 +164,8 @@ fn pca() -> ColourModel {
 
 impl Node for FactorizeAligned {
     const KIND: &'static str = "FactorizeAligned";
-    const VERSION: u32 = 1;
+    // 2: components in the measured frame (`measured_rank`, output `base`).
+    const VERSION: u32 = 2;
     const DOC: &'static str =
         "Global factorization of a BTF in its local frames, fitted so that its decode through Unalign is closest";
     const INPUTS: &'static [Port] = &[
@@ -165,6 +174,7 @@ impl Node for FactorizeAligned {
     ];
     const OUTPUTS: &'static [Port] = &[
         Port::new("factorized", &["Factorized"], "the factorization on the local samplings (decode with Unalign)"),
+        Port::new("base", &["Factorized"], "the measured_rank components in the measured frame (Unalign's base)"),
         Port::new(
             "metrics",
             &["Metrics"],
@@ -174,6 +184,9 @@ impl Node for FactorizeAligned {
     type Params = FactorizeAlignedParams;
 
     fn check(p: &Self::Params) -> Result<(), ParamError> {
+        if p.measured_rank > p.rank {
+            return Err(ParamError::field("measured_rank", "at most rank: the mean is always an aligned component"));
+        }
         if p.fit.cg_iterations == 0 {
             return Err(ParamError::field("fit", "cg_iterations must be at least 1"));
         }
@@ -184,20 +197,22 @@ impl Node for FactorizeAligned {
         let btf = ctx.input::<Btf>("btf")?;
         let frames = ctx.input::<Frames>("frames")?;
         let started = Instant::now();
-        let t = factorize_through_frames(btf, frames, p.colour, p.rank, p.solver, p.seed, &p.fit)?;
+        let t = factorize_through_frames(btf, frames, p.colour, p.rank, p.measured_rank, p.solver, p.seed, &p.fit)?;
         let fit_seconds = started.elapsed().as_secs_f64();
         let mut m = Metrics::new();
-        for (f, suffix) in [(&t.initial, "_svd"), (&t.refined, "")] {
-            let back = restore(&Btf::from_source(f, DEFAULT_MEMORY_BUDGET)?, frames)?;
+        for ((aligned, base), suffix) in [((&t.initial.0, &t.initial.1), "_svd"), ((&t.refined, &t.base), "")] {
+            let mut back = restore(&Btf::from_source(aligned, DEFAULT_MEMORY_BUDGET)?, frames)?;
+            add_base(&mut back, &Btf::from_source(base, DEFAULT_MEMORY_BUDGET)?)?;
             let (rmse, rms, psnr) = dense_errors(btf, &back)?;
             m.set(&format!("rmse{suffix}"), rmse).set(&format!("rms_error{suffix}"), rms);
             m.set(&format!("psnr_db{suffix}"), psnr);
         }
         let raw = (btf.texels() * btf.angular() * btf.channels() * 2) as f64;
-        let stored = t.refined.stored_bytes() as f64;
+        let stored = (t.refined.stored_bytes() + t.base.stored_bytes()) as f64;
         m.set("stored_bytes", stored).set("raw_half_bytes", raw).set("compression_ratio", raw / stored);
         m.set("fit_seconds", fit_seconds);
         ctx.output("factorized", t.refined);
+        ctx.output("base", t.base);
         ctx.output("metrics", m);
         Ok(())
     }

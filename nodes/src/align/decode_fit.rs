@@ -55,6 +55,8 @@ pub struct ChannelFactors {
 #[derive(Clone, Debug, PartialEq)]
 pub struct ChannelFit {
     pub factors: ChannelFactors,
+    /// Components in the measured frame ([`fit_hybrid_through_decode`]; none otherwise).
+    pub base: ChannelFactors,
     pub rms: Vec<f64>,
 }
 
@@ -179,6 +181,22 @@ pub fn fit_through_decode(
     init: Vec<ChannelFactors>,
     params: &DecodeFitParams,
 ) -> Result<Vec<ChannelFit>, AlignError> {
+    let none = init.iter().map(|_| ChannelFactors { k: 0, spatial: vec![], angular: vec![] }).collect();
+    fit_hybrid_through_decode(measured, frames, local, init, none, params)
+}
+
+/// [`fit_through_decode`] with `base` components in the measured frame
+/// besides the aligned ones: `B_x = sum_g a_xg G_g + Q_x A_x Q_x'^T`, both
+/// kinds fitted jointly. `base` factors are `texels x k` and
+/// `(views * lights) x k`; the fit returns them in [`ChannelFit::base`].
+pub fn fit_hybrid_through_decode(
+    measured: &Btf,
+    frames: &Frames,
+    local: (&Sampling, &Sampling),
+    init: Vec<ChannelFactors>,
+    base: Vec<ChannelFactors>,
+    params: &DecodeFitParams,
+) -> Result<Vec<ChannelFit>, AlignError> {
     if frames.width() != measured.width() || frames.height() != measured.height() {
         return Err(AlignError::FrameShape {
             frames_w: frames.width(),
@@ -192,48 +210,149 @@ pub fn fit_through_decode(
     }
     let d = Decodes::new(frames, measured.views(), measured.lights(), local);
     let n = measured.texels();
-    for f in &init {
+    assert_eq!(init.len(), base.len(), "one aligned and one base set per channel");
+    for (f, g) in init.iter().zip(&base) {
         assert_eq!(f.spatial.len(), n * f.k, "spatial factors are texels x k");
         assert_eq!(f.angular.len(), d.local() * f.k, "angular factors are local directions x k");
+        assert_eq!(g.spatial.len(), n * g.k, "base spatial factors are texels x k");
+        assert_eq!(g.angular.len(), measured.angular() * g.k, "base angular factors are directions x k");
     }
-    Ok(init.into_iter().enumerate().map(|(c, f)| fit_channel(measured.channel(c), &d, f, params)).collect())
+    Ok(init
+        .into_iter()
+        .zip(base)
+        .enumerate()
+        .map(|(c, (f, g))| fit_channel(measured.channel(c), &d, f, g, params))
+        .collect())
 }
 
-fn fit_channel(b: &[f32], d: &Decodes, init: ChannelFactors, params: &DecodeFitParams) -> ChannelFit {
-    let (k, m) = (init.k, d.local());
-    // Components one after the other, each an `mv x ml` matrix.
-    let mut comps: Vec<f64> =
-        (0..k).flat_map(|t| (0..m).map(move |i| (t, i))).map(|(t, i)| init.angular[i * k + t]).collect();
-    let mut u = init.spatial;
-    let mut rms = vec![coefficients(b, d, &comps, k, &mut u)];
+/// Sizes of a hybrid model: `k` aligned components of `m` local samples,
+/// `kb` base components of `a` measured samples.
+#[derive(Clone, Copy)]
+struct Shape {
+    k: usize,
+    kb: usize,
+    m: usize,
+    a: usize,
+}
+
+impl Shape {
+    fn coefficients(self) -> usize {
+        self.k + self.kb
+    }
+    fn components(self) -> usize {
+        self.k * self.m + self.kb * self.a
+    }
+    /// Component `t` (aligned first, then base) in the concatenated vector.
+    fn range(self, t: usize) -> std::ops::Range<usize> {
+        if t < self.k {
+            t * self.m..(t + 1) * self.m
+        } else {
+            let o = self.k * self.m + (t - self.k) * self.a;
+            o..o + self.a
+        }
+    }
+}
+
+/// Column-major `rows x k` factors (component after component) from row-major ones, and back.
+fn by_component(f: &[f64], k: usize, rows: usize) -> Vec<f64> {
+    (0..k).flat_map(|t| (0..rows).map(move |i| i * k + t)).map(|i| f[i]).collect()
+}
+
+fn by_row(f: &[f64], k: usize, rows: usize) -> Vec<f64> {
+    (0..rows).flat_map(|i| (0..k).map(move |t| t * rows + i)).map(|i| f[i]).collect()
+}
+
+fn fit_channel(
+    b: &[f32],
+    d: &Decodes,
+    init: ChannelFactors,
+    base: ChannelFactors,
+    params: &DecodeFitParams,
+) -> ChannelFit {
+    let sh = Shape { k: init.k, kb: base.k, m: d.local(), a: d.nv * d.nl };
+    let n = b.len() / sh.a.max(1);
+    let mut comps = by_component(&init.angular, sh.k, sh.m);
+    comps.extend(by_component(&base.angular, sh.kb, sh.a));
+    let kc = sh.coefficients();
+    let mut u: Vec<f64> = (0..n)
+        .flat_map(|j| init.spatial[j * sh.k..(j + 1) * sh.k].iter().chain(&base.spatial[j * sh.kb..(j + 1) * sh.kb]))
+        .copied()
+        .collect();
+    let mut rms = vec![coefficients(b, d, sh, &comps, &mut u)];
     for _ in 0..params.iterations {
-        components(b, d, &u, k, params.cg_iterations.max(1), &mut comps);
-        rms.push(coefficients(b, d, &comps, k, &mut u));
+        components(b, d, sh, &u, params.cg_iterations.max(1), &mut comps);
+        rms.push(coefficients(b, d, sh, &comps, &mut u));
     }
-    let angular = (0..m).flat_map(|i| (0..k).map(move |t| (t, i))).map(|(t, i)| comps[t * m + i]).collect();
-    ChannelFit { factors: ChannelFactors { k, spatial: u, angular }, rms }
+    let split =
+        |lo: usize, hi: usize| -> Vec<f64> { (0..n).flat_map(|j| u[j * kc + lo..j * kc + hi].to_vec()).collect() };
+    let factors =
+        ChannelFactors { k: sh.k, spatial: split(0, sh.k), angular: by_row(&comps[..sh.k * sh.m], sh.k, sh.m) };
+    let base =
+        ChannelFactors { k: sh.kb, spatial: split(sh.k, kc), angular: by_row(&comps[sh.k * sh.m..], sh.kb, sh.a) };
+    ChannelFit { factors, base, rms }
 }
 
-/// The coefficient step: per texel the least-squares `u_x` for the decoded
-/// components. Returns the RMS error over the channel.
-fn coefficients(b: &[f32], d: &Decodes, comps: &[f64], k: usize, u: &mut [f64]) -> f64 {
-    let (m, a) = (d.local(), d.nv * d.nl);
+/// A hybrid model's shape and decodes.
+struct Model<'a> {
+    d: &'a Decodes,
+    sh: Shape,
+}
+
+impl Model<'_> {
+    /// The model's prediction of texel `j` for components `p` (in the layout
+    /// of [`Shape`]) and coefficients `uj`: `out = Q (sum_t uj_t p_t) Q^T + sum_g uj_g p_g`.
+    fn predict(&self, j: usize, uj: &[f64], p: &[f64], tmp: &mut [f64], s: &mut [f64], out: &mut [f64]) {
+        s.fill(0.0);
+        for (t, &c) in uj[..self.sh.k].iter().enumerate() {
+            s.iter_mut().zip(&p[self.sh.range(t)]).for_each(|(x, y)| *x += c * y);
+        }
+        self.d.decode(j, s, tmp, out);
+        for (g, &c) in uj[self.sh.k..].iter().enumerate() {
+            out.iter_mut().zip(&p[self.sh.range(self.sh.k + g)]).for_each(|(x, y)| *x += c * y);
+        }
+    }
+
+    /// Adds `uj (x) [Q^T r Q, ..., r, ...]`, the gradient of texel `j`'s fit
+    /// with residual-like `r`, to `acc`.
+    fn back_project(&self, j: usize, uj: &[f64], r: &[f64], tmp: &mut [f64], back: &mut [f64], acc: &mut [f64]) {
+        if self.sh.k > 0 {
+            self.d.encode_t(j, r, tmp, back);
+            for (t, &c) in uj[..self.sh.k].iter().enumerate() {
+                acc[self.sh.range(t)].iter_mut().zip(back.iter()).for_each(|(x, y)| *x += c * y);
+            }
+        }
+        for (g, &c) in uj[self.sh.k..].iter().enumerate() {
+            acc[self.sh.range(self.sh.k + g)].iter_mut().zip(r).for_each(|(x, y)| *x += c * y);
+        }
+    }
+}
+
+/// The coefficient step: per texel the least-squares coefficients for the
+/// decoded components. Returns the RMS error over the channel.
+fn coefficients(b: &[f32], d: &Decodes, sh: Shape, comps: &[f64], u: &mut [f64]) -> f64 {
+    let (kc, a) = (sh.coefficients(), sh.a);
+    if kc == 0 {
+        return (b.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / b.len().max(1) as f64).sqrt();
+    }
     let errs: Vec<f64> = u
-        .par_chunks_mut(k)
+        .par_chunks_mut(kc)
         .enumerate()
         .map(|(j, uj)| {
             let bj: Vec<f64> = b[j * a..(j + 1) * a].iter().map(|&x| x as f64).collect();
             let mut tmp = vec![0.0; d.nv * d.ml];
-            let mut dec = vec![0.0; k * a];
-            for t in 0..k {
-                d.decode(j, &comps[t * m..(t + 1) * m], &mut tmp, &mut dec[t * a..(t + 1) * a]);
+            let mut dec = vec![0.0; kc * a];
+            for t in 0..sh.k {
+                d.decode(j, &comps[sh.range(t)], &mut tmp, &mut dec[t * a..(t + 1) * a]);
+            }
+            for t in sh.k..kc {
+                dec[t * a..(t + 1) * a].copy_from_slice(&comps[sh.range(t)]);
             }
             let col = |t: usize| &dec[t * a..(t + 1) * a];
-            let g = nalgebra::DMatrix::from_fn(k, k, |p, q| dot(col(p), col(q)));
-            let rhs = nalgebra::DVector::from_fn(k, |p, _| dot(col(p), &bj));
+            let g = nalgebra::DMatrix::from_fn(kc, kc, |p, q| dot(col(p), col(q)));
+            let rhs = nalgebra::DVector::from_fn(kc, |p, _| dot(col(p), &bj));
             // A tiny ridge keeps collinear decoded components (e.g. all in the null space) solvable.
             let ridge = 1e-12 * g.trace().max(f64::MIN_POSITIVE);
-            if let Some(ch) = (g + nalgebra::DMatrix::identity(k, k) * ridge).cholesky() {
+            if let Some(ch) = (g + nalgebra::DMatrix::identity(kc, kc) * ridge).cholesky() {
                 let sol = ch.solve(&rhs);
                 if sol.iter().all(|x| x.is_finite()) {
                     uj.copy_from_slice(sol.as_slice());
@@ -241,7 +360,7 @@ fn coefficients(b: &[f32], d: &Decodes, comps: &[f64], k: usize, u: &mut [f64]) 
             }
             let mut e = 0.0;
             for (i, &x) in bj.iter().enumerate() {
-                let y: f64 = (0..k).map(|t| uj[t] * dec[t * a + i]).sum();
+                let y: f64 = (0..kc).map(|t| uj[t] * dec[t * a + i]).sum();
                 e += (x - y) * (x - y);
             }
             e
@@ -250,42 +369,41 @@ fn coefficients(b: &[f32], d: &Decodes, comps: &[f64], k: usize, u: &mut [f64]) 
     (errs.iter().sum::<f64>() / b.len().max(1) as f64).sqrt()
 }
 
-/// The component step: Jacobi-preconditioned conjugate gradients on
-/// `sum_x u_x (x) Q_x^T (Q_x A_x Q_x^T - B_x) Q_x = 0`, from the current components.
-fn components(b: &[f32], d: &Decodes, u: &[f64], k: usize, steps: usize, comps: &mut [f64]) {
-    let (m, a) = (d.local(), d.nv * d.nl);
-    let n = u.len() / k;
-    let len = k * m;
-    // H(p) = sum_x u_x (x) Q^T Q (sum_t u_xt p_t) Q^T Q.
+/// The component step: Jacobi-preconditioned conjugate gradients on the
+/// normal equations of all components, from their current values.
+fn components(b: &[f32], d: &Decodes, sh: Shape, u: &[f64], steps: usize, comps: &mut [f64]) {
+    let (kc, m, a) = (sh.coefficients(), sh.m, sh.a);
+    if kc == 0 {
+        return;
+    }
+    let n = u.len() / kc;
+    let len = sh.components();
+    let scratch = || (vec![0.0; d.nv * d.ml], vec![0.0; m], vec![0.0; a], vec![0.0; m]);
+    let model = Model { d, sh };
+    // H(p) = sum_x gradient of |prediction(p)|^2 / 2.
     let apply = |p: &[f64]| {
         reduce(n, len, |j, acc| {
-            let uj = &u[j * k..(j + 1) * k];
-            let mut s = vec![0.0; m];
-            for (t, &c) in uj.iter().enumerate() {
-                s.iter_mut().zip(&p[t * m..(t + 1) * m]).for_each(|(x, y)| *x += c * y);
-            }
-            let (mut tmp, mut dec, mut back) = (vec![0.0; d.nv * d.ml], vec![0.0; a], vec![0.0; m]);
-            d.decode(j, &s, &mut tmp, &mut dec);
-            d.encode_t(j, &dec, &mut tmp, &mut back);
-            for (t, &c) in uj.iter().enumerate() {
-                acc[t * m..(t + 1) * m].iter_mut().zip(&back).for_each(|(x, y)| *x += c * y);
-            }
+            let uj = &u[j * kc..(j + 1) * kc];
+            let (mut tmp, mut s, mut pred, mut back) = scratch();
+            model.predict(j, uj, p, &mut tmp, &mut s, &mut pred);
+            model.back_project(j, uj, &pred, &mut tmp, &mut back, acc);
         })
     };
     let rhs = reduce(n, len, |j, acc| {
-        let uj = &u[j * k..(j + 1) * k];
+        let uj = &u[j * kc..(j + 1) * kc];
         let bj: Vec<f64> = b[j * a..(j + 1) * a].iter().map(|&x| x as f64).collect();
-        let (mut tmp, mut back) = (vec![0.0; d.nv * d.ml], vec![0.0; m]);
-        d.encode_t(j, &bj, &mut tmp, &mut back);
-        for (t, &c) in uj.iter().enumerate() {
-            acc[t * m..(t + 1) * m].iter_mut().zip(&back).for_each(|(x, y)| *x += c * y);
-        }
+        let (mut tmp, _, _, mut back) = scratch();
+        model.back_project(j, uj, &bj, &mut tmp, &mut back, acc);
     });
     let diag = reduce(n, len, |j, acc| {
-        let g = d.gram_diagonal(j);
-        for t in 0..k {
-            let c = u[j * k + t] * u[j * k + t];
-            acc[t * m..(t + 1) * m].iter_mut().zip(&g).for_each(|(x, y)| *x += c * y);
+        let g = if sh.k > 0 { d.gram_diagonal(j) } else { vec![] };
+        for t in 0..kc {
+            let c = u[j * kc + t] * u[j * kc + t];
+            if t < sh.k {
+                acc[sh.range(t)].iter_mut().zip(&g).for_each(|(x, y)| *x += c * y);
+            } else {
+                acc[sh.range(t)].iter_mut().for_each(|x| *x += c);
+            }
         }
     });
     let top = diag.iter().cloned().fold(0.0, f64::max);
@@ -325,40 +443,35 @@ pub enum ThroughFramesError {
     Decorrelate(#[from] crate::decorrelate::DecorrelateError),
     #[error(transparent)]
     Factorize(#[from] crate::factorize::FactorizeError),
+    #[error(transparent)]
+    Btf(#[from] crate::BtfError),
+    #[error("measured_rank {measured} is more than rank {rank}: the mean is always an aligned component")]
+    MeasuredRank { measured: usize, rank: usize },
+    #[error("components in the measured frame add up only in a linear colour space (Pca, Yuv, Rgb), not {0:?}")]
+    NonlinearColour(ColourModel),
 }
 
 /// A global factorization of `measured` in the local `frames`, before and
 /// after the refinement through the decode, and the refinement's history.
 pub struct ThroughFrames {
-    /// The truncated SVD of the reparameterized BTF (what `Factorize` gives).
-    pub initial: Factorized,
-    /// Its refinement: decodes (through `Unalign`) closer to `measured`.
+    /// The truncated SVDs (what `Factorize` gives): of the reparameterized
+    /// rest for the aligned part, of the measured BTF for the base.
+    pub initial: (Factorized, Factorized),
+    /// The aligned part refined, on the local samplings (decode through `Unalign`).
     pub refined: Factorized,
+    /// The components in the measured frame refined with it (none when
+    /// `measured_rank` is 0). Their colour transform has no offset, so the
+    /// decode is the sum of both parts.
+    pub base: Factorized,
     /// Per channel, RMS in the measured directions after each step (see [`ChannelFit`]).
     pub rms: Vec<Vec<f64>>,
 }
 
-/// Decorrelates `measured` (the colour transform is fitted on it),
-/// reparameterizes it into `frames`, factorizes it globally with `rank`
-/// components plus the mean, and refines all `rank + 1` components through
-/// the decode. With a linear colour model (PCA, YUV, RGB) the refined
-/// objective is exactly the error after `Unalign`; with the log model it is
-/// that error in the decorrelated space.
-pub fn factorize_through_frames(
-    measured: &Btf,
-    frames: &Frames,
-    colour: ColourModel,
-    rank: usize,
-    solver: Solver,
-    seed: u64,
-    fit: &DecodeFitParams,
-) -> Result<ThroughFrames, ThroughFramesError> {
-    let d = decorrelate(measured, colour)?;
-    let aligned = super::reparameterize(&d.btf, frames)?;
-    let params = FactorizeParams { method: Method::Global { rank: Rank::Fixed(rank) }, solver, seed };
-    let initial = factorize_btf(&aligned, &d.transform, &params)?;
-    let Repr::Blocks(chans) = &initial.repr else { unreachable!("a global factorization is block-wise") };
-    let init = chans
+/// Factors of every channel of a global factorization (scale folded into
+/// the spatial factors).
+fn global_factors(f: &Factorized) -> Vec<ChannelFactors> {
+    let Repr::Blocks(chans) = &f.repr else { unreachable!("a global factorization is block-wise") };
+    chans
         .iter()
         .map(|c| {
             let b = &c.blocks[0];
@@ -366,20 +479,92 @@ pub fn factorize_through_frames(
             let spatial = (0..b.rows * k).map(|i| b.spatial[i] as f64 * b.scale[i % k] as f64).collect();
             ChannelFactors { k, spatial, angular: b.angular.iter().map(|&x| x as f64).collect() }
         })
-        .collect();
-    let fits = fit_through_decode(&d.btf, frames, (aligned.views(), aligned.lights()), init, fit)?;
-    let (n, m) = (aligned.texels(), aligned.angular());
-    let blocks = fits
-        .iter()
-        .map(|f| ChannelBlocks::whole(Block::from_factors(n, m, f.factors.k, &f.factors.spatial, &f.factors.angular)))
-        .collect();
-    let ranks: Vec<usize> = fits.iter().map(|f| f.factors.k).collect();
-    let refined = Factorized {
-        method: format!("global through frames, components={ranks:?}"),
-        repr: Repr::Blocks(blocks),
-        ..initial.clone()
+        .collect()
+}
+
+/// A global factorization without components in the shape of `btf`: decodes to zero.
+fn none_in(btf: &Btf) -> Factorized {
+    let (n, m) = (btf.texels(), btf.angular());
+    let chans = (0..btf.channels()).map(|_| ChannelBlocks::whole(Block::from_factors(n, m, 0, &[], &[])));
+    Factorized {
+        width: btf.width(),
+        height: btf.height(),
+        views: btf.views().clone(),
+        lights: btf.lights().clone(),
+        transform: crate::decorrelate::ColourTransform::identity(btf.channels()),
+        method: "no components".into(),
+        repr: Repr::Blocks(chans.collect()),
+    }
+}
+
+/// `template` with the given per-channel factors.
+fn with_factors(template: &Factorized, factors: &[ChannelFactors], method: String) -> Factorized {
+    let (n, m) = (template.texels(), template.angular());
+    let blocks = factors.iter().map(|f| ChannelBlocks::whole(Block::from_factors(n, m, f.k, &f.spatial, &f.angular)));
+    Factorized { method, repr: Repr::Blocks(blocks.collect()), ..template.clone() }
+}
+
+/// Decorrelates `measured` (the colour transform is fitted on it) and
+/// factorizes it with `rank + 1` global components refined through the
+/// decode: `measured_rank` of them in the measured frame (initialised by
+/// the truncated SVD of the BTF), the others (the mean among them) in the
+/// local frames (initialised by the SVD of the reparameterized rest). With
+/// a linear colour model (PCA, YUV, RGB) the refined objective is exactly
+/// the error after `Unalign`; with the log model it is that error in the
+/// decorrelated space (and `measured_rank` must be 0).
+#[allow(clippy::too_many_arguments)]
+pub fn factorize_through_frames(
+    measured: &Btf,
+    frames: &Frames,
+    colour: ColourModel,
+    rank: usize,
+    measured_rank: usize,
+    solver: Solver,
+    seed: u64,
+    fit: &DecodeFitParams,
+) -> Result<ThroughFrames, ThroughFramesError> {
+    if measured_rank > rank {
+        return Err(ThroughFramesError::MeasuredRank { measured: measured_rank, rank });
+    }
+    if measured_rank > 0 && colour == ColourModel::LogLumaChroma {
+        return Err(ThroughFramesError::NonlinearColour(colour));
+    }
+    let d = decorrelate(measured, colour)?;
+    let global = |k| FactorizeParams { method: Method::Global { rank: Rank::Fixed(k) }, solver, seed };
+    // The base: mean + measured_rank - 1 components, in the decorrelated space.
+    let plain = crate::decorrelate::ColourTransform::identity(d.btf.channels());
+    let base = match measured_rank {
+        0 => none_in(&d.btf),
+        k => factorize_btf(&d.btf, &plain, &global(k - 1))?,
     };
-    Ok(ThroughFrames { initial, refined, rms: fits.into_iter().map(|f| f.rms).collect() })
+    let mut rest = d.btf.clone();
+    if measured_rank > 0 {
+        let dec = Btf::from_source(&base, crate::btf::DEFAULT_MEMORY_BUDGET)?;
+        rest.data_mut().iter_mut().zip(dec.data()).for_each(|(x, y)| *x -= y);
+    }
+    let aligned = super::reparameterize(&rest, frames)?;
+    drop(rest);
+    let initial = factorize_btf(&aligned, &d.transform, &global(rank - measured_rank))?;
+    let base_init = global_factors(&base);
+    let fits = fit_hybrid_through_decode(
+        &d.btf,
+        frames,
+        (aligned.views(), aligned.lights()),
+        global_factors(&initial),
+        base_init,
+        fit,
+    )?;
+    let ranks: Vec<usize> = fits.iter().map(|f| f.factors.k).collect();
+    let aligned_factors: Vec<ChannelFactors> = fits.iter().map(|f| f.factors.clone()).collect();
+    let refined = with_factors(&initial, &aligned_factors, format!("global through frames, components={ranks:?}"));
+    // The base decodes by the linear part of the transform, so both parts add up.
+    let linear = crate::decorrelate::ColourTransform { mean: [0.0; 3], ..d.transform.clone() };
+    let base = if measured_rank > 0 { Factorized { transform: linear, ..base } } else { base };
+    let factors: Vec<ChannelFactors> = fits.iter().map(|f| f.base.clone()).collect();
+    let ranks: Vec<usize> = factors.iter().map(|f| f.k).collect();
+    let refined_base = with_factors(&base, &factors, format!("global in the measured frame, components={ranks:?}"));
+    let (initial, base) = ((initial, base), refined_base);
+    Ok(ThroughFrames { initial, refined, base, rms: fits.into_iter().map(|f| f.rms).collect() })
 }
 
 #[cfg(test)]

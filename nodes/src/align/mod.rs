@@ -33,7 +33,7 @@ pub mod window;
 
 pub use correlate::{ShFactors, So3Grid};
 pub use frames::Frames;
-pub use reparam::{local_sampling, original_sampling, reparameterize, restore};
+pub use reparam::{add_base, local_sampling, original_sampling, reparameterize, restore};
 pub use window::{SampleWindow, SampledFactors};
 
 use crate::rng::Rng;
@@ -136,6 +136,8 @@ pub enum AlignError {
         "a sampling of {got} directions is not the local sampling of an aligned BTF (its directions and one more ring)"
     )]
     LocalSampling { got: usize },
+    #[error("the base is {base}, not in the measured directions of the restored BTF ({restored})")]
+    BaseShape { base: String, restored: String },
 }
 
 impl AlignParams {

@@ -246,6 +246,27 @@ pub fn restore(aligned: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
     Ok(Btf::from_data(aligned.width(), aligned.height(), channels, views.clone(), lights.clone(), data)?)
 }
 
+/// Adds components kept in the measured frame (`FactorizeAligned`'s
+/// `base`, decoded) to a [`restore`]d BTF of the same shape.
+pub fn add_base(restored: &mut Btf, base: &Btf) -> Result<(), AlignError> {
+    let shape = |b: &Btf| (b.width(), b.height(), b.channels(), b.views().len(), b.lights().len());
+    if shape(restored) != shape(base) || restored.views() != base.views() || restored.lights() != base.lights() {
+        let show = |b: &Btf| {
+            format!(
+                "{}x{} texels, {} channels, {} x {} directions",
+                b.width(),
+                b.height(),
+                b.channels(),
+                b.views().len(),
+                b.lights().len()
+            )
+        };
+        return Err(AlignError::BaseShape { base: show(base), restored: show(restored) });
+    }
+    restored.data_mut().iter_mut().zip(base.data()).for_each(|(x, y)| *x += y);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -392,6 +392,53 @@ fn fitted_through_decode(btf: &Btf, frames: &Frames, aligned: &Btf, r: usize) ->
     rmse(&restore(&dec, frames).unwrap(), btf)
 }
 
+/// RMSE of `kb` components in the measured frame and `r - kb` aligned,
+/// initialised from the SVD of the BTF and of its aligned residual, fitted jointly.
+fn hybrid_through_decode(btf: &Btf, frames: &Frames, r: usize, kb: usize) -> f64 {
+    use super::decode_fit::{fit_hybrid_through_decode, DecodeFitParams};
+    let env = |k: &str| std::env::var(k).ok().and_then(|x| x.parse::<f64>().ok());
+    let p = DecodeFitParams {
+        iterations: env("DIAG_ALS").map_or(6, |x| x as usize),
+        cg_iterations: env("DIAG_CG").map_or(8, |x| x as usize),
+    };
+    let base = rank_r(btf, kb);
+    let mut resid = btf.clone();
+    resid.data_mut().iter_mut().zip(base.data()).for_each(|(x, b)| *x -= b);
+    let aligned = reparameterize(&resid, frames).unwrap();
+    let fits = fit_hybrid_through_decode(
+        btf,
+        frames,
+        (aligned.views(), aligned.lights()),
+        svd_factors(&aligned, r - kb),
+        svd_factors(btf, kb),
+        &p,
+    )
+    .unwrap();
+    let mut dec = aligned.clone();
+    let mut sum = btf.clone();
+    for (c, f) in fits.iter().enumerate() {
+        let (k, m) = (f.factors.k, aligned.angular());
+        for (i, row) in dec.channel_mut(c).chunks_mut(m).enumerate() {
+            for (j, x) in row.iter_mut().enumerate() {
+                *x = (0..k).map(|t| f.factors.spatial[i * k + t] * f.factors.angular[j * k + t]).sum::<f64>() as f32;
+            }
+        }
+    }
+    let back = restore(&dec, frames).unwrap();
+    let a = btf.angular();
+    for (c, f) in fits.iter().enumerate() {
+        let kb = f.base.k;
+        let src = back.channel(c).to_vec();
+        for (i, row) in sum.channel_mut(c).chunks_mut(a).enumerate() {
+            for (j, x) in row.iter_mut().enumerate() {
+                *x = src[i * a + j]
+                    + (0..kb).map(|t| f.base.spatial[i * kb + t] * f.base.angular[j * kb + t]).sum::<f64>() as f32;
+            }
+        }
+    }
+    rmse(&sum, btf)
+}
+
 /// Compression at equal rank before and after alignment, measured in the
 /// original parameterization, with the estimated frames and with the true
 /// ones, and the error of the reparameterization round trip alone.
@@ -409,6 +456,16 @@ fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Fra
             .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t).unwrap(), btf)))
             .unwrap_or_default();
         let fitted = fitted_through_decode(btf, frames, &aligned, r);
+        if let Ok(list) = std::env::var("DIAG_BASE") {
+            for kb in list.split(',').filter_map(|x| x.parse::<usize>().ok()).filter(|&kb| kb <= r) {
+                let e = hybrid_through_decode(btf, frames, r, kb);
+                eprintln!(
+                    "{label}: rank {r} = {kb} measured + {} aligned, fitted jointly: {e:.5} ({:.1}% lower)",
+                    r - kb,
+                    100.0 * (1.0 - e / rmse(&rank_r(btf, r), btf))
+                );
+            }
+        }
         eprintln!(
             "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}; fitted through the decode {fitted:.5} ({:.1}% lower)",
             100.0 * (1.0 - after / before),
