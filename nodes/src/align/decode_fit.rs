@@ -629,6 +629,46 @@ mod tests {
     }
 
     #[test]
+    fn a_component_shared_in_the_measured_frame_is_fitted_as_a_base_component() {
+        // Texel-varying shadowing-like term in the measured frame on top of a
+        // rank-2 model in the local frames: one base and two aligned
+        // components fit it better than three aligned ones (measured 0.039
+        // against 0.067 after 8 alternations; the alternation converges
+        // slowly towards the exact fit, 0.032 after 30).
+        let (mut b, f) = decoded_rank_two(8);
+        let vecs = b.views().vectors().to_vec();
+        let nl = vecs.len();
+        for j in 0..8 {
+            let w = 0.5 + 0.2 * (j as f64 * 0.9).cos();
+            let r = b.reflectance_mut(0, j);
+            for (v, dv) in vecs.iter().enumerate() {
+                for (l, dl) in vecs.iter().enumerate() {
+                    r[v * nl + l] += (w * (2.0 * dv[0] * dl[1]).tanh()) as f32;
+                }
+            }
+        }
+        let a = reparameterize(&b, &f).unwrap();
+        let p = DecodeFitParams { iterations: 8, cg_iterations: 8 };
+        let aligned = fit_through_decode(&b, &f, (a.views(), a.lights()), svd_init(&a, 3), &p).unwrap().remove(0);
+        // Base from the SVD of the measured BTF, aligned part from the SVD of the aligned rest.
+        let base = svd_init(&b, 1);
+        let mut rest = b.clone();
+        let (n, m) = (b.texels(), b.angular());
+        for (i, x) in rest.data_mut().iter_mut().enumerate() {
+            *x -= (base[0].spatial[i / m] * base[0].angular[i % m]) as f32;
+        }
+        let ra = reparameterize(&rest, &f).unwrap();
+        let hybrid =
+            fit_hybrid_through_decode(&b, &f, (a.views(), a.lights()), svd_init(&ra, 2), base, &p).unwrap().remove(0);
+        let (e3, e21) = (*aligned.rms.last().unwrap(), *hybrid.rms.last().unwrap());
+        eprintln!("3 aligned {:?}, 1 base + 2 aligned {:?}", aligned.rms, hybrid.rms);
+        assert!(e21 < 0.7 * e3, "{e21} against {e3}");
+        assert_eq!((hybrid.factors.k, hybrid.base.k), (2, 1));
+        assert_eq!(hybrid.base.spatial.len(), n);
+        assert!(hybrid.rms.windows(2).all(|w| w[1] <= w[0] * (1.0 + 1e-9)), "{:?}", hybrid.rms);
+    }
+
+    #[test]
     fn results_do_not_depend_on_the_thread_count() {
         let (b, f) = decoded_rank_two(40);
         let run = |threads| {

@@ -368,37 +368,13 @@ fn svd_factors(btf: &Btf, r: usize) -> Vec<super::decode_fit::ChannelFactors> {
         .collect()
 }
 
-/// RMSE in the measured directions of the rank-`r` factorization of
-/// `aligned` refined through the decode.
-fn fitted_through_decode(btf: &Btf, frames: &Frames, aligned: &Btf, r: usize) -> f64 {
-    use super::decode_fit::{fit_through_decode, DecodeFitParams};
-    let env = |k: &str| std::env::var(k).ok().and_then(|x| x.parse::<f64>().ok());
-    let p = DecodeFitParams {
-        iterations: env("DIAG_ALS").map_or(6, |x| x as usize),
-        cg_iterations: env("DIAG_CG").map_or(8, |x| x as usize),
-    };
-    let fits =
-        fit_through_decode(btf, frames, (aligned.views(), aligned.lights()), svd_factors(aligned, r), &p).unwrap();
-    let mut dec = aligned.clone();
-    for (c, f) in fits.iter().enumerate() {
-        eprintln!("  channel {c}: rms {:?}", f.rms.iter().map(|x| format!("{x:.5}")).collect::<Vec<_>>());
-        let (k, m) = (f.factors.k, aligned.angular());
-        for (i, row) in dec.channel_mut(c).chunks_mut(m).enumerate() {
-            for (j, x) in row.iter_mut().enumerate() {
-                *x = (0..k).map(|t| f.factors.spatial[i * k + t] * f.factors.angular[j * k + t]).sum::<f64>() as f32;
-            }
-        }
-    }
-    rmse(&restore(&dec, frames).unwrap(), btf)
-}
-
 /// RMSE of `kb` components in the measured frame and `r - kb` aligned,
 /// initialised from the SVD of the BTF and of its aligned residual, fitted jointly.
 fn hybrid_through_decode(btf: &Btf, frames: &Frames, r: usize, kb: usize) -> f64 {
     use super::decode_fit::{fit_hybrid_through_decode, DecodeFitParams};
     let env = |k: &str| std::env::var(k).ok().and_then(|x| x.parse::<f64>().ok());
     let p = DecodeFitParams {
-        iterations: env("DIAG_ALS").map_or(6, |x| x as usize),
+        iterations: env("DIAG_ALS").map_or(12, |x| x as usize),
         cg_iterations: env("DIAG_CG").map_or(8, |x| x as usize),
     };
     let base = rank_r(btf, kb);
@@ -440,14 +416,18 @@ fn hybrid_through_decode(btf: &Btf, frames: &Frames, r: usize, kb: usize) -> f64
 }
 
 /// Compression at equal rank before and after alignment, measured in the
-/// original parameterization, with the estimated frames and with the true
-/// ones, and the error of the reparameterization round trip alone.
+/// original parameterization: the SVD of the reparameterized BTF (with the
+/// estimated frames and with the true ones), and the factorization fitted
+/// through the decode with all components aligned and with half of them in
+/// the measured frame (`DIAG_BASE=1,2,..` adds other splits). Returns per
+/// rank the error before and the better of the two fitted ones.
 fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Frames>) -> Vec<(f64, f64)> {
     let mut out = Vec::new();
-    let trip = rmse(&restore(&reparameterize(btf, frames).unwrap(), frames).unwrap(), btf);
-    eprintln!("{label}: round trip reparameterize -> restore alone: RMSE {trip:.5}");
     let aligned = reparameterize(btf, frames).unwrap();
+    let trip = rmse(&restore(&aligned, frames).unwrap(), btf);
+    eprintln!("{label}: round trip reparameterize -> restore alone: RMSE {trip:.5}");
     let oracle = truth.map(|t| (t, reparameterize(btf, t).unwrap()));
+    let pct = |e: f64, before: f64| 100.0 * (1.0 - e / before);
     for r in [1, 2, 4, 8] {
         let before = rmse(&rank_r(btf, r), btf);
         let after = rmse(&restore(&rank_r(&aligned, r), frames).unwrap(), btf);
@@ -455,40 +435,27 @@ fn compression_table(label: &str, btf: &Btf, frames: &Frames, truth: Option<&Fra
             .as_ref()
             .map(|(t, a)| format!(", true frames {:.5}", rmse(&restore(&rank_r(a, r), t).unwrap(), btf)))
             .unwrap_or_default();
-        let fitted = fitted_through_decode(btf, frames, &aligned, r);
-        if let Ok(list) = std::env::var("DIAG_BASE") {
-            for kb in list.split(',').filter_map(|x| x.parse::<usize>().ok()).filter(|&kb| kb <= r) {
-                let e = hybrid_through_decode(btf, frames, r, kb);
-                eprintln!(
-                    "{label}: rank {r} = {kb} measured + {} aligned, fitted jointly: {e:.5} ({:.1}% lower)",
-                    r - kb,
-                    100.0 * (1.0 - e / rmse(&rank_r(btf, r), btf))
-                );
-            }
-        }
         eprintln!(
-            "{label}: rank {r}: RMSE before {before:.5}, after {after:.5} ({:.1}% lower){o}; fitted through the decode {fitted:.5} ({:.1}% lower)",
-            100.0 * (1.0 - after / before),
-            100.0 * (1.0 - fitted / before)
+            "{label}: rank {r}: RMSE before {before:.5}; SVD after alignment {after:.5} ({:.1}% lower){o}",
+            pct(after, before)
         );
-        out.push((before, fitted));
-        // Diagnostic: `kg` components in the measured frame, the rest aligned on the residual.
-        if std::env::var("DIAG_HYBRID").is_ok() {
-            for kg in 1..r {
-                let base = rank_r(btf, kg);
-                let mut resid = btf.clone();
-                resid.data_mut().iter_mut().zip(base.data()).for_each(|(x, b)| *x -= b);
-                let back = restore(&rank_r(&reparameterize(&resid, frames).unwrap(), r - kg), frames).unwrap();
-                let mut sum = base;
-                sum.data_mut().iter_mut().zip(back.data()).for_each(|(x, b)| *x += b);
-                let e = rmse(&sum, btf);
-                eprintln!(
-                    "{label}: rank {r} = {kg} measured + {} aligned: {e:.5} ({:.1}% lower)",
-                    r - kg,
-                    100.0 * (1.0 - e / before)
-                );
-            }
+        let mut splits = vec![0, r / 2];
+        if let Ok(list) = std::env::var("DIAG_BASE") {
+            splits.extend(list.split(',').filter_map(|x| x.parse::<usize>().ok()).filter(|&kb| kb <= r));
         }
+        splits.sort_unstable();
+        splits.dedup();
+        let mut best = f64::INFINITY;
+        for kb in splits {
+            let e = hybrid_through_decode(btf, frames, r, kb);
+            eprintln!(
+                "{label}: rank {r} = {kb} measured + {} aligned, fitted through the decode: {e:.5} ({:.1}% lower)",
+                r - kb,
+                pct(e, before)
+            );
+            best = best.min(e);
+        }
+        out.push((before, best));
     }
     out
 }
@@ -499,15 +466,18 @@ fn compression_gain_at_equal_rank() {
     let (btf, truth, _) = synth_case();
     let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
     let t = Frames::from_rotations(btf.width(), btf.height(), &truth);
-    // Issue 5: at least 20 % lower at equal rank (measured 49/40/36/20.5 % at ranks 1/2/4/8).
+    // Issue 5: at least 20 % lower at equal rank, fitted through the decode
+    // (measured 57/59/60/58 % at ranks 1/2/4/8 with all components aligned).
     for (r, (before, after)) in compression_table("synthetic", &btf, &frames, Some(&t)).into_iter().enumerate() {
         assert!(after < 0.8 * before, "synthetic, rank {}: {after} against {before}", 1 << r);
     }
     let (g, gtruth) = gravel_case_with_truth(12);
     let (frames, _) = align_btf(&g, &diag_params()).unwrap();
     let t = Frames::from_rotations(g.width(), g.height(), &gtruth);
-    // Not met on the gravel BTF above rank 2 (see docs/benchmarks.md).
-    compression_table("gravel", &g, &frames, Some(&t));
+    // Measured 65/45 % (all aligned) at ranks 1/2, 31/20.1 % (half in the measured frame) at 4/8.
+    for (r, (before, after)) in compression_table("gravel", &g, &frames, Some(&t)).into_iter().enumerate() {
+        assert!(after < 0.8 * before, "gravel, rank {}: {after} against {before}", 1 << r);
+    }
 }
 
 #[test]
