@@ -165,7 +165,8 @@ fn pca() -> ColourModel {
 impl Node for FactorizeAligned {
     const KIND: &'static str = "FactorizeAligned";
     // 2: components in the measured frame (`measured_rank`, output `base`).
-    const VERSION: u32 = 2;
+    // 3: 8 alternations by default (was 6).
+    const VERSION: u32 = 3;
     const DOC: &'static str =
         "Global factorization of a BTF in its local frames, fitted so that its decode through Unalign is closest";
     const INPUTS: &'static [Port] = &[

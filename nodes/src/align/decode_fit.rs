@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 #[serde(default, deny_unknown_fields)]
 pub struct DecodeFitParams {
     /// Alternations of the component and coefficient steps (0 = only the
-    /// coefficients are refitted). Default: 6.
+    /// coefficients are refitted). Default: 8.
     pub iterations: usize,
     /// Conjugate-gradient steps per component step (>= 1). Default: 8.
     pub cg_iterations: usize,
@@ -37,7 +37,7 @@ pub struct DecodeFitParams {
 
 impl Default for DecodeFitParams {
     fn default() -> Self {
-        DecodeFitParams { iterations: 6, cg_iterations: 8 }
+        DecodeFitParams { iterations: 8, cg_iterations: 8 }
     }
 }
 
