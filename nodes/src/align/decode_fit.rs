@@ -669,6 +669,35 @@ mod tests {
     }
 
     #[test]
+    fn the_composite_fit_refuses_bad_splits_and_decodes_to_what_it_measured() {
+        let (b, f) = decoded_rank_two(6);
+        let mut rgb = Btf::zeros(6, 1, 3, b.views().clone(), b.lights().clone(), 1 << 26).unwrap();
+        for c in 0..3 {
+            for j in 0..6 {
+                let src: Vec<f32> = b.reflectance(0, j).iter().map(|x| x * (1.0 + 0.2 * c as f32)).collect();
+                rgb.reflectance_mut(c, j).copy_from_slice(&src);
+            }
+        }
+        let p = DecodeFitParams { iterations: 2, cg_iterations: 4 };
+        let run =
+            |colour, rank, measured| factorize_through_frames(&rgb, &f, colour, rank, measured, Solver::Exact, 0, &p);
+        assert!(matches!(run(ColourModel::Pca, 2, 3), Err(ThroughFramesError::MeasuredRank { measured: 3, rank: 2 })));
+        assert!(matches!(run(ColourModel::LogLumaChroma, 2, 1), Err(ThroughFramesError::NonlinearColour(_))));
+        let t = run(ColourModel::Pca, 2, 1).unwrap();
+        // The two parts decode, summed, to the fitted error; the base decodes linearly.
+        let mut back = restore(&Btf::from_source(&t.refined, 1 << 26).unwrap(), &f).unwrap();
+        crate::align::add_base(&mut back, &Btf::from_source(&t.base, 1 << 26).unwrap()).unwrap();
+        let (_, rms, _) = crate::factorize::dense_errors(&rgb, &back).unwrap();
+        let fitted = (t.rms.iter().map(|r| r.last().unwrap().powi(2)).sum::<f64>() / 3.0).sqrt();
+        assert!((rms - fitted).abs() < 0.05 * fitted + 1e-4, "decoded {rms}, fitted {fitted}");
+        assert_eq!(t.base.transform.mean, [0.0; 3]);
+        assert_eq!(t.base.ranks(), vec![1, 1, 1]);
+        // Zero components in the measured frame decode to exactly zero.
+        let none = run(ColourModel::Pca, 2, 0).unwrap();
+        assert!(Btf::from_source(&none.base, 1 << 26).unwrap().data().iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
     fn results_do_not_depend_on_the_thread_count() {
         let (b, f) = decoded_rank_two(40);
         let run = |threads| {
