@@ -216,6 +216,9 @@ fn align_compression_maps_back_to_the_measured_directions_identically_on_one_and
             let (refined, svd) = (m(&fit, "rms_error"), m(&fit, "rms_error_svd"));
             assert_eq!(refined, m(&back, "rms_error"), "Unalign with the base decodes what FactorizeAligned measured");
             assert!(refined <= svd * 1.001, "hybrid rank {rank}: refined {refined} against the SVD's {svd}");
+            // Issue 5's gain at equal rank (measured 62/45/26% lower at ranks 2/4/8 here).
+            let before = m(&format!("measured/fit[rank={rank}]"), "rms_error");
+            assert!(refined < 0.8 * before, "hybrid rank {rank}: {refined} against {before} before alignment");
             eprintln!("rank {rank}: {measured} components in the measured frame: {refined}");
         }
         eprintln!("round trip {trip}, rank 1 before alignment {rank1}");
