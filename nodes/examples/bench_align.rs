@@ -1,6 +1,6 @@
 //! Benchmark of the alignment (dissertation Tables 5.1 and 5.2, and the
 //! throughput target of issue 5). Run in release:
-//! `cargo run --release -p meso-nodes --example bench_align [threads] [all|tables|throughput|grid]`.
+//! `cargo run --release -p meso-nodes --example bench_align [threads] [all|tables|throughput|grid|measured|through]`.
 //! Prints the correlation time per pair on the `(2L+1)^3` grid for direct
 //! evaluation and the FFT path, and reflectance functions aligned per second.
 
@@ -57,6 +57,63 @@ fn main() {
     if part == "all" || part == "measured" {
         measured(&mut rng, &pool, threads);
     }
+    if part == "all" || part == "through" {
+        through(&mut rng, &pool, threads);
+    }
+}
+
+/// The factorization fitted through the decode (`FactorizeAligned`) against
+/// the SVD of the measured BTF, on 16 x 16 texels of one lobe in frames
+/// tilted by up to 10 degrees (bonn81, RGB with PCA).
+fn through(rng: &mut Rng, pool: &rayon::ThreadPool, threads: usize) {
+    use meso_nodes::align::decode_fit::{factorize_through_frames, DecodeFitParams};
+    use meso_nodes::align::Frames;
+    use meso_nodes::decorrelate::{decorrelate, ColourModel};
+    use meso_nodes::factorize::{dense_errors, factorize, FactorizeParams, Method, Rank};
+    use meso_nodes::linalg::Solver;
+    let side = 16;
+    let s = Sampling::bonn81();
+    let mut btf = meso_nodes::Btf::zeros(side, side, 3, s.clone(), s.clone(), 1 << 30).unwrap();
+    let mut rots = Vec::new();
+    for j in 0..side * side {
+        let r = euler_zyz(rng.f64() * std::f64::consts::TAU, rng.f64() * 10f64.to_radians(), rng.f64() * 6.0);
+        let rt = transpose(&r);
+        let albedo = 0.5 + 0.5 * rng.f64();
+        for c in 0..3 {
+            let f = btf.reflectance_mut(c, j);
+            for v in 0..s.len() {
+                let wo = mat_vec(&rt, s.vector(v));
+                for l in 0..s.len() {
+                    f[v * s.len() + l] = (albedo * (1.0 - 0.2 * c as f64) * lobe(mat_vec(&rt, s.vector(l)), wo)) as f32;
+                }
+            }
+        }
+        rots.push(r);
+    }
+    let frames = Frames::from_rotations(side, side, &rots);
+    println!("\nFit through the decode ({} texels, bonn81, RGB), {threads} threads", side * side);
+    let back = |f: &meso_nodes::factorize::Factorized| meso_nodes::Btf::from_source(f, 1 << 30).unwrap();
+    pool.install(|| {
+        for rank in [2, 8] {
+            let t = Instant::now();
+            let d = decorrelate(&btf, ColourModel::Pca).unwrap();
+            let params = FactorizeParams { method: Method::Global { rank: Rank::Fixed(rank) }, solver: Solver::Auto, seed: 0 };
+            let f = factorize(&d, &params).unwrap();
+            let svd_s = t.elapsed().as_secs_f64();
+            let (_, svd_rms, _) = dense_errors(&btf, &back(&f)).unwrap();
+            let fit = DecodeFitParams::default();
+            let t = Instant::now();
+            let r = factorize_through_frames(&btf, &frames, ColourModel::Pca, rank, 0, Solver::Auto, 0, &fit).unwrap();
+            let fit_s = t.elapsed().as_secs_f64();
+            let dec = meso_nodes::align::restore(&back(&r.refined), &frames).unwrap();
+            let (_, fit_rms, _) = dense_errors(&btf, &dec).unwrap();
+            println!(
+                "  rank {rank}: measured-frame SVD {svd_s:.3} s, RMS {svd_rms:.5}; fitted through the decode {fit_s:.3} s ({:.1}x), RMS {fit_rms:.5} ({:.1}% lower)",
+                fit_s / svd_s,
+                100.0 * (1.0 - fit_rms / svd_rms)
+            );
+        }
+    });
 }
 
 /// Anisotropic lobe (exponents 6 along x, 48 along y) plus diffuse, times

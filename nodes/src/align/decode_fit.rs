@@ -148,18 +148,20 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 
 /// Sums per-texel contributions of length `len` over fixed chunks of texels
 /// (independent of the thread count), then the chunks in order.
-fn reduce<F>(texels: usize, len: usize, f: F) -> Vec<f64>
+/// `make` gives each chunk its scratch buffers.
+fn reduce<S, M, F>(texels: usize, len: usize, make: M, f: F) -> Vec<f64>
 where
-    F: Fn(usize, &mut [f64]) + Sync,
+    M: Fn() -> S + Sync,
+    F: Fn(usize, &mut S, &mut [f64]) + Sync,
 {
     let chunk = texels.div_ceil(32).max(1);
     let starts: Vec<usize> = (0..texels).step_by(chunk).collect();
     let parts: Vec<Vec<f64>> = starts
         .par_iter()
         .map(|&s| {
-            let mut acc = vec![0.0; len];
+            let (mut acc, mut scratch) = (vec![0.0; len], make());
             for j in s..(s + chunk).min(texels) {
-                f(j, &mut acc);
+                f(j, &mut scratch, &mut acc);
             }
             acc
         })
@@ -382,30 +384,33 @@ fn components(b: &[f32], d: &Decodes, sh: Shape, u: &[f64], steps: usize, comps:
     let model = Model { d, sh };
     // H(p) = sum_x gradient of |prediction(p)|^2 / 2.
     let apply = |p: &[f64]| {
-        reduce(n, len, |j, acc| {
+        reduce(n, len, scratch, |j, (tmp, s, pred, back), acc| {
             let uj = &u[j * kc..(j + 1) * kc];
-            let (mut tmp, mut s, mut pred, mut back) = scratch();
-            model.predict(j, uj, p, &mut tmp, &mut s, &mut pred);
-            model.back_project(j, uj, &pred, &mut tmp, &mut back, acc);
+            model.predict(j, uj, p, tmp, s, pred);
+            model.back_project(j, uj, pred, tmp, back, acc);
         })
     };
-    let rhs = reduce(n, len, |j, acc| {
+    let rhs = reduce(n, len, scratch, |j, (tmp, _, bj, back), acc| {
         let uj = &u[j * kc..(j + 1) * kc];
-        let bj: Vec<f64> = b[j * a..(j + 1) * a].iter().map(|&x| x as f64).collect();
-        let (mut tmp, _, _, mut back) = scratch();
-        model.back_project(j, uj, &bj, &mut tmp, &mut back, acc);
+        bj.iter_mut().zip(&b[j * a..(j + 1) * a]).for_each(|(x, &y)| *x = y as f64);
+        model.back_project(j, uj, bj, tmp, back, acc);
     });
-    let diag = reduce(n, len, |j, acc| {
-        let g = if sh.k > 0 { d.gram_diagonal(j) } else { vec![] };
-        for t in 0..kc {
-            let c = u[j * kc + t] * u[j * kc + t];
-            if t < sh.k {
-                acc[sh.range(t)].iter_mut().zip(&g).for_each(|(x, y)| *x += c * y);
-            } else {
-                acc[sh.range(t)].iter_mut().for_each(|x| *x += c);
+    let diag = reduce(
+        n,
+        len,
+        || (),
+        |j, _, acc| {
+            let g = if sh.k > 0 { d.gram_diagonal(j) } else { vec![] };
+            for t in 0..kc {
+                let c = u[j * kc + t] * u[j * kc + t];
+                if t < sh.k {
+                    acc[sh.range(t)].iter_mut().zip(&g).for_each(|(x, y)| *x += c * y);
+                } else {
+                    acc[sh.range(t)].iter_mut().for_each(|x| *x += c);
+                }
             }
-        }
-    });
+        },
+    );
     let top = diag.iter().cloned().fold(0.0, f64::max);
     // Unread entries (null space) get no preconditioned step and so keep their values.
     let inv: Vec<f64> = diag.iter().map(|&x| if x > 1e-12 * top { 1.0 / x } else { 0.0 }).collect();
