@@ -96,7 +96,9 @@ impl Node for CrackFit {
     // `refine_passes` replace `marker_level`, `min_cell_area`).
     // 5: the opposite wedges around points where four cells meet are
     // joined before the pair merges.
-    const VERSION: u32 = 5;
+    // 6: refinement bends vertices, halves its steps after two passes and
+    // searches the crack width again between passes (`refine_passes` 4).
+    const VERSION: u32 = 6;
     const DOC: &'static str = "Fit a crack pattern to a height map (watershed cells, medial-axis polyline sites)";
     const INPUTS: &'static [Port] = &[Port::new("heightmap", &["Image"], "a height map (first channel)")];
     const OUTPUTS: &'static [Port] = &[

@@ -3,8 +3,15 @@
 //! dynamics), take the medial axis of each cell (ridge of the distance to
 //! its border) and reduce its core to a polyline site, estimate the crack
 //! width and depth factor by least squares against the input, then merge
-//! cells by synthesis and take the shape statistics (length, orientation,
-//! regularity) from the recovered sites.
+//! cells and refine the sites by synthesis and take the shape statistics
+//! (length, orientation, regularity) from the recovered sites.
+//!
+//! Why the width is searched again during refinement: the first estimate
+//! comes from raw medial-axis sites, whose errors a wide crack profile
+//! forgives (at length 2 of the spacing it picks 3.0 for a true 1.5, and
+//! even the true sites under that width correlate only 0.85 with the
+//! input); as the sites sharpen, a narrower profile fits and in turn lets
+//! finer moves pay off.
 //!
 //! Why merging: long polylines cross their neighbours, and the Voronoi cell
 //! of a polyline crossed by another is two opposite wedges that meet only at
@@ -41,8 +48,10 @@ pub struct FitParams {
     /// Rounds of merging cells by synthesis; 0 keeps one site per cell. Default 8; `0..=64`.
     pub merge_rounds: usize,
     /// Passes of per-site refinement by synthesis (scaling, end segments,
-    /// rotation, shift); each pass renders the field about 30 times per
-    /// move at 128 x 128. Default 2; `0..=8`.
+    /// rotation, shift, bends); each pass renders the field about 30 times
+    /// per move at 128 x 128. The first two take coarse steps, each later
+    /// one halves them, and the crack width is searched again before each
+    /// pass after the first. Default 4; `0..=8`.
     pub refine_passes: usize,
     /// Medial-axis texels kept for the site are those whose distance to the
     /// cell border is at least `core` times the cell's largest. Default 0.6; `(0, 1]`.
@@ -59,7 +68,7 @@ impl Default for FitParams {
             smooth: 0.7,
             dynamics: 0.12,
             merge_rounds: 8,
-            refine_passes: 2,
+            refine_passes: 4,
             core: 0.6,
             seed: 1,
         }
@@ -466,9 +475,24 @@ enum Move {
     Shift(f64, f64),
     /// The first (`false`) or last (`true`) end segment scaled by the factor.
     End(bool, f64),
+    /// Vertex `i` moved across the chord (first to last vertex) by the
+    /// offset, texels: bends the polyline (a medial axis cut by crossing
+    /// sites gives its bends poorly).
+    Bend(usize, f64),
 }
 
 impl Move {
+    /// The move with its step scaled by `f` (factors raised to the power `f`).
+    fn scaled(self, f: f64) -> Move {
+        match self {
+            Move::Scale(s) => Move::Scale(s.powf(f)),
+            Move::Rotate(a) => Move::Rotate(a * f),
+            Move::Shift(x, y) => Move::Shift(x * f, y * f),
+            Move::End(last, s) => Move::End(last, s.powf(f)),
+            Move::Bend(i, o) => Move::Bend(i, o * f),
+        }
+    }
+
     fn apply(self, s: &Site) -> Site {
         let c = s.cog();
         let map = |q: &[f64; 2]| {
@@ -480,9 +504,19 @@ impl Move {
                     [c[0] + cs * r[0] - sn * r[1], c[1] + sn * r[0] + cs * r[1]]
                 }
                 Move::Shift(dx, dy) => [q[0] + dx, q[1] + dy],
-                Move::End(..) => *q,
+                Move::End(..) | Move::Bend(..) => *q,
             }
         };
+        if let Move::Bend(i, off) = self {
+            let mut pts = s.points.clone();
+            let (a, b) = (pts[0], *pts.last().expect("non-empty"));
+            let len = super::dist(a, b);
+            if i < pts.len() && len > 1e-9 {
+                let nrm = [-(b[1] - a[1]) / len, (b[0] - a[0]) / len];
+                pts[i] = [pts[i][0] + off * nrm[0], pts[i][1] + off * nrm[1]];
+            }
+            return Site::new(s.scale, pts);
+        }
         if let Move::End(last, f) = self {
             let mut pts = s.points.clone();
             let m = pts.len();
@@ -496,25 +530,33 @@ impl Move {
     }
 }
 
-/// The moves of the refinement: coarse, then fine.
-const MOVES: [Move; 16] = [
-    Move::Scale(0.7),
-    Move::Scale(1.4),
-    Move::End(false, 1.5),
-    Move::End(true, 1.5),
-    Move::End(false, 0.6),
-    Move::End(true, 0.6),
-    Move::Rotate(0.2),
-    Move::Rotate(-0.2),
-    Move::Shift(1.5, 0.0),
-    Move::Shift(-1.5, 0.0),
-    Move::Shift(0.0, 1.5),
-    Move::Shift(0.0, -1.5),
-    Move::Scale(0.85),
-    Move::Scale(1.18),
-    Move::Rotate(0.1),
-    Move::Rotate(-0.1),
+/// The moves of the refinement, in pairs of opposite moves (the second is
+/// tried only on the sites the first left unchanged): coarse, then fine
+/// (the last [`FINE`] pairs, left out of the passes that halve the steps);
+/// then the bends ([`bends`]).
+const MOVES: [[Move; 2]; 8] = [
+    [Move::Scale(0.7), Move::Scale(1.4)],
+    [Move::End(false, 1.5), Move::End(false, 0.6)],
+    [Move::End(true, 1.5), Move::End(true, 0.6)],
+    [Move::Rotate(0.2), Move::Rotate(-0.2)],
+    [Move::Shift(1.5, 0.0), Move::Shift(-1.5, 0.0)],
+    [Move::Shift(0.0, 1.5), Move::Shift(0.0, -1.5)],
+    [Move::Scale(0.85), Move::Scale(1.18)],
+    [Move::Rotate(0.1), Move::Rotate(-0.1)],
 ];
+
+/// The number of fine pairs at the end of [`MOVES`].
+const FINE: usize = 2;
+
+/// Bends of every vertex of a polyline of `segments` segments, both ways.
+fn bends(segments: usize) -> impl Iterator<Item = [Move; 2]> {
+    (0..=segments).map(|i| [Move::Bend(i, 1.5), Move::Bend(i, -1.5)])
+}
+
+/// Step factor of refinement pass `pass`: two coarse passes, then halving.
+fn pass_step(pass: usize) -> f64 {
+    0.5f64.powi(pass.saturating_sub(1) as i32)
+}
 
 /// The neighbourhood of a refined site: its bounding box grown by this
 /// many mean spacings (a moved site changes its cell and the cracks around it).
@@ -547,6 +589,19 @@ impl Synth<'_> {
         Ok(render_spaced(sites, &params, spacing)?.0)
     }
 
+    /// The least-squares depth factor of a rendered field against the
+    /// input and the squared error left: `(error, amount)`.
+    fn depth_fit(&self, r: &Image) -> (f64, f64) {
+        let (mut num, mut den) = (0.0, 0.0);
+        for (&o, &v) in self.observed.iter().zip(r.data()) {
+            num += o as f64 * v as f64;
+            den += v as f64 * v as f64;
+        }
+        let amount = if den > 0.0 { num / den } else { 0.0 };
+        let err: f64 = self.observed.iter().zip(r.data()).map(|(&o, &v)| (o as f64 - amount * v as f64).powi(2)).sum();
+        (err, amount)
+    }
+
     /// The medial-axis core is shorter or longer than the site it came from:
     /// searches a global length factor `k` about each site's centre and the
     /// crack width; for each, the depth factor is a least-squares fit.
@@ -556,15 +611,7 @@ impl Synth<'_> {
         for &k in &[0.5, 0.75, 1.0, 1.25, 1.5] {
             let trial: Vec<Site> = cores.iter().map(|c| site_from(c, self.segments, k, &self.dom)).collect();
             for &width in &[0.75, 1.0, 1.5, 2.0, 3.0, 4.5] {
-                let r = self.render(&trial, width, None)?;
-                let (mut num, mut den) = (0.0, 0.0);
-                for (&o, &v) in self.observed.iter().zip(r.data()) {
-                    num += o as f64 * v as f64;
-                    den += v as f64 * v as f64;
-                }
-                let amount = if den > 0.0 { num / den } else { 0.0 };
-                let err: f64 =
-                    self.observed.iter().zip(r.data()).map(|(&o, &v)| (o as f64 - amount * v as f64).powi(2)).sum();
+                let (err, amount) = self.depth_fit(&self.render(&trial, width, None)?);
                 if best.is_none_or(|b| err < b.0) {
                     best = Some((err, k, width, amount));
                 }
@@ -572,6 +619,23 @@ impl Synth<'_> {
         }
         let (_, k, width, amount) = best.expect("at least one trial");
         Ok((k, width, amount))
+    }
+
+    /// The crack width among `current` times a few factors that fits
+    /// `sites` best, with its least-squares depth factor: the first search
+    /// runs on raw medial-axis cores, whose errors a wide profile forgives;
+    /// refined sites call for narrower cracks. Returns `(width, amount)`.
+    fn search_width(&self, sites: &[Site], current: f64) -> Result<(f64, f64), CrackError> {
+        let mut best: Option<(f64, f64, f64)> = None;
+        for f in [0.8, 0.9, 1.0, 1.1, 1.25] {
+            let width = (current * f).clamp(0.05, 64.0);
+            let (err, amount) = self.depth_fit(&self.render(sites, width, None)?);
+            if best.is_none_or(|b| err < b.0) {
+                best = Some((err, width, amount));
+            }
+        }
+        let (_, width, amount) = best.expect("at least one trial");
+        Ok((width, amount))
     }
 
     /// Two pieces as one: the union of their cores (the second shifted to
@@ -821,37 +885,55 @@ impl Synth<'_> {
     /// both a merged site, whose core spans most of its polyline, and a cell
     /// whose core is a short piece of its medial axis; nor does a medial
     /// axis cut by a crossing site give its direction exactly.
-    fn refine(&self, mut sites: Vec<Site>, width: f64, amount: f64, moves: &[Move]) -> Result<Vec<Site>, CrackError> {
+    fn refine(
+        &self,
+        mut sites: Vec<Site>,
+        width: f64,
+        amount: f64,
+        moves: &[[Move; 2]],
+    ) -> Result<Vec<Site>, CrackError> {
         let dom = self.dom;
         let n = sites.len();
         let spacing = ((dom.w * dom.h) as f64 / n.max(1) as f64).sqrt();
-        for mv in moves {
-            let mut base = self.render(&sites, width, Some(spacing))?;
-            let mut todo: Vec<usize> = (0..n).collect();
-            while !todo.is_empty() {
-                let mut batch: Vec<(usize, Site, Region)> = Vec::new();
-                let mut rest = Vec::new();
-                for i in todo.drain(..) {
-                    let v = mv.apply(&sites[i]);
-                    let both = Site::new(0, sites[i].points.iter().chain(&v.points).copied().collect());
-                    let region = Region::around(&both, REFINE_MARGIN * spacing, &dom);
-                    if batch.iter().any(|b| b.2.overlaps(&region, &dom)) {
-                        rest.push(i);
-                    } else {
-                        batch.push((i, v, region));
+        // Kept current by copying each accepted change's region (the batch rule).
+        let mut base = self.render(&sites, width, Some(spacing))?;
+        for pair in moves {
+            let mut moved = vec![false; n];
+            for (k, mv) in pair.iter().enumerate() {
+                let mut todo: Vec<usize> = (0..n).filter(|&i| k == 0 || !moved[i]).collect();
+                while !todo.is_empty() {
+                    let mut batch: Vec<(usize, Site, Region)> = Vec::new();
+                    let mut rest = Vec::new();
+                    for i in todo.drain(..) {
+                        let v = mv.apply(&sites[i]);
+                        if v == sites[i] {
+                            // A bend of a vertex the site lacks, a point site scaled.
+                            continue;
+                        }
+                        let both = Site::new(0, sites[i].points.iter().chain(&v.points).copied().collect());
+                        let region = Region::around(&both, REFINE_MARGIN * spacing, &dom);
+                        if batch.iter().any(|b| b.2.overlaps(&region, &dom)) {
+                            rest.push(i);
+                        } else {
+                            batch.push((i, v, region));
+                        }
                     }
-                }
-                todo = rest;
-                let mut trial_sites = sites.clone();
-                for (i, v, _) in &batch {
-                    trial_sites[*i] = v.clone();
-                }
-                let trial = self.render(&trial_sites, width, Some(spacing))?;
-                for (i, v, region) in batch {
-                    let before = region.sse(self.observed, base.data(), amount, &dom);
-                    if region.sse(self.observed, trial.data(), amount, &dom) < before {
-                        sites[i] = v;
-                        region.copy(trial.data(), base.data_mut(), &dom);
+                    todo = rest;
+                    if batch.is_empty() {
+                        break;
+                    }
+                    let mut trial_sites = sites.clone();
+                    for (i, v, _) in &batch {
+                        trial_sites[*i] = v.clone();
+                    }
+                    let trial = self.render(&trial_sites, width, Some(spacing))?;
+                    for (i, v, region) in batch {
+                        let before = region.sse(self.observed, base.data(), amount, &dom);
+                        if region.sse(self.observed, trial.data(), amount, &dom) < before {
+                            sites[i] = v;
+                            moved[i] = true;
+                            region.copy(trial.data(), base.data_mut(), &dom);
+                        }
                     }
                 }
             }
@@ -931,10 +1013,20 @@ pub fn fit(height: &Image, p: &FitParams) -> Result<CrackFit, CrackError> {
         cores = synth.join_crossings(cores, &quads, first)?;
         cores = synth.merge(cores, first, p.merge_rounds)?;
     }
-    let (k, width, amount) = synth.search(&cores)?;
+    let (k, mut width, mut amount) = synth.search(&cores)?;
     let mut sites: Vec<Site> = cores.iter().map(|c| site_from(c, p.segments, k, &dom)).collect();
-    for _ in 0..p.refine_passes {
-        sites = synth.refine(sites, width, amount, &MOVES)?;
+    for pass in 0..p.refine_passes {
+        if pass > 0 {
+            (width, amount) = synth.search_width(&sites, width)?;
+        }
+        let step = pass_step(pass);
+        let kept = if step < 1.0 { MOVES.len() - FINE } else { MOVES.len() };
+        let scaled: Vec<[Move; 2]> =
+            MOVES[..kept].iter().copied().chain(bends(p.segments)).map(|m| m.map(|mv| mv.scaled(step))).collect();
+        sites = synth.refine(sites, width, amount, &scaled)?;
+    }
+    if p.refine_passes > 0 {
+        (width, amount) = synth.search_width(&sites, width)?;
     }
 
     // Shape statistics of the sites.
@@ -1021,28 +1113,34 @@ mod tests {
         (c, f.pattern.sites.len())
     }
 
-    #[test]
-    fn fitting_a_generated_pattern_reproduces_its_heights_and_site_count() {
-        // Point sites up to polylines one and a half site spacings long
-        // (length 1.5 crosses neighbours: the watershed finds about 83
-        // cells for the 60 sites, merging brings them back).
-        for (seed, tileable, length) in [(4u64, false, 0.0), (5, true, 0.6), (3, true, 1.0), (9, true, 1.5)] {
-            let (c, n) = round_trip(seed, tileable, length);
-            assert!(c >= 0.8, "seed {seed} length {length}: correlation {c}");
-            assert!((n as f64 - 60.0).abs() <= 6.0, "seed {seed} length {length}: {n} sites for 60");
-        }
+    fn assert_round_trip(seed: u64, tileable: bool, length: f64) {
+        let (c, n) = round_trip(seed, tileable, length);
+        assert!(c >= 0.8, "seed {seed} length {length}: correlation {c}");
+        assert!((n as f64 - 60.0).abs() <= 6.0, "seed {seed} length {length}: {n} sites for 60 (10%)");
     }
 
     #[test]
-    fn polylines_twice_the_spacing_are_fitted_short_of_the_target() {
+    fn fitting_point_and_short_sites_reproduces_heights_and_site_count() {
+        assert_round_trip(4, false, 0.0);
+        assert_round_trip(5, true, 0.6);
+    }
+
+    #[test]
+    fn fitting_long_sites_reproduces_heights_and_site_count() {
+        // Length 1.5 crosses neighbours: the watershed finds about 83 cells
+        // for the 60 sites, merging brings them back.
+        assert_round_trip(3, true, 1.0);
+        assert_round_trip(9, true, 1.5);
+    }
+
+    #[test]
+    fn fitting_polylines_twice_the_spacing_reproduces_heights_and_site_count() {
         // Length 2: most polylines cross one or more neighbours and the
-        // watershed finds 96 cells for 60 sites; joining at crossings,
-        // merging and refinement recover the count (63, 57, 63 for seeds 3,
-        // 7, 9) but correlate about 0.73 (0.44 before them), short of the
-        // issue's 0.8.
-        let (c, n) = round_trip(3, true, 2.0);
-        assert!(c >= 0.7, "correlation {c}");
-        assert!((n as f64 - 60.0).abs() <= 6.0, "{n} sites for 60");
+        // watershed finds 96 cells for 60 sites; joining at crossings and
+        // merging recover the count (63, 57, 63 for seeds 3, 7, 9), and
+        // refinement with bends, halving steps and the crack width searched
+        // again between passes lifts the correlation from 0.64 to about 0.83.
+        assert_round_trip(3, true, 2.0);
     }
 
     #[test]
