@@ -13,13 +13,12 @@
 //! Components no measured direction reads (most of the extra ring) keep
 //! their initial values: they lie in the null space of the normal equations.
 
-use super::reparam::Interp;
+use super::reparam::TexelDecode;
 use super::{AlignError, Frames};
 use crate::btf::Triangulation;
 use crate::decorrelate::{decorrelate, ColourModel};
 use crate::factorize::{factorize_btf, Block, ChannelBlocks, FactorizeParams, Factorized, Method, Rank, Repr};
 use crate::linalg::Solver;
-use crate::sh::wigner::transpose;
 use crate::{Btf, Sampling};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -62,7 +61,7 @@ pub struct ChannelFit {
 
 /// Per texel, the decode's view and light interpolations.
 struct Decodes {
-    per: Vec<(Interp, Interp)>,
+    per: Vec<TexelDecode>,
     nv: usize,
     nl: usize,
     mv: usize,
@@ -70,75 +69,17 @@ struct Decodes {
 }
 
 impl Decodes {
-    fn new(frames: &Frames, views: &Sampling, lights: &Sampling, local: (&Sampling, &Sampling)) -> Self {
-        let (tv, tl) = (Triangulation::new(local.0), Triangulation::new(local.1));
-        let same = views.directions() == lights.directions() && local.0.directions() == local.1.directions();
+    fn new(frames: &Frames, measured: (&Sampling, &Sampling), local: (&Sampling, &Sampling)) -> Self {
+        let tri = (Triangulation::new(local.0), Triangulation::new(local.1));
         let per = (0..frames.texels())
             .into_par_iter()
-            .map(|j| {
-                let rt = transpose(&frames.rotation(j));
-                let qv = Interp::new(&tv, views, &rt);
-                let ql = if same { qv.clone() } else { Interp::new(&tl, lights, &rt) };
-                (qv, ql)
-            })
+            .map(|j| TexelDecode::new((&tri.0, &tri.1), measured, &frames.rotation(j)))
             .collect();
-        Decodes { per, nv: views.len(), nl: lights.len(), mv: local.0.len(), ml: local.1.len() }
+        Decodes { per, nv: measured.0.len(), nl: measured.1.len(), mv: local.0.len(), ml: local.1.len() }
     }
 
     fn local(&self) -> usize {
         self.mv * self.ml
-    }
-
-    /// `out = Q_v s Q_l^T` for texel `j` (`s` is `mv x ml`, `out` is `nv x nl`).
-    fn decode(&self, j: usize, s: &[f64], tmp: &mut [f64], out: &mut [f64]) {
-        let (qv, ql) = &self.per[j];
-        let ml = self.ml;
-        for v in 0..self.nv {
-            let t = &mut tmp[v * ml..(v + 1) * ml];
-            t.fill(0.0);
-            for &(i, w) in qv.row(v) {
-                t.iter_mut().zip(&s[i as usize * ml..(i as usize + 1) * ml]).for_each(|(a, b)| *a += w * b);
-            }
-            let o = &mut out[v * self.nl..(v + 1) * self.nl];
-            for (l, x) in o.iter_mut().enumerate() {
-                *x = ql.row(l).iter().map(|&(i, w)| w * t[i as usize]).sum();
-            }
-        }
-    }
-
-    /// `out = Q_v^T r Q_l` for texel `j` (`r` is `nv x nl`, `out` is `mv x ml`).
-    fn encode_t(&self, j: usize, r: &[f64], tmp: &mut [f64], out: &mut [f64]) {
-        let (qv, ql) = &self.per[j];
-        let ml = self.ml;
-        out.fill(0.0);
-        for v in 0..self.nv {
-            let t = &mut tmp[v * ml..(v + 1) * ml];
-            t.fill(0.0);
-            for (l, &x) in r[v * self.nl..(v + 1) * self.nl].iter().enumerate() {
-                for &(i, w) in ql.row(l) {
-                    t[i as usize] += w * x;
-                }
-            }
-            for &(i, w) in qv.row(v) {
-                out[i as usize * ml..(i as usize + 1) * ml].iter_mut().zip(t.iter()).for_each(|(a, b)| *a += w * b);
-            }
-        }
-    }
-
-    /// The diagonal of `Q_v^T Q_v (x) Q_l^T Q_l` for texel `j`, as `mv x ml`.
-    fn gram_diagonal(&self, j: usize) -> Vec<f64> {
-        let (qv, ql) = &self.per[j];
-        let diag = |q: &Interp, m: usize| {
-            let mut d = vec![0.0; m];
-            for k in 0..q.rows() {
-                for &(i, w) in q.row(k) {
-                    d[i as usize] += w * w;
-                }
-            }
-            d
-        };
-        let (dv, dl) = (diag(qv, self.mv), diag(ql, self.ml));
-        dv.iter().flat_map(|a| dl.iter().map(move |b| a * b)).collect()
     }
 }
 
@@ -199,18 +140,8 @@ pub fn fit_hybrid_through_decode(
     base: Vec<ChannelFactors>,
     params: &DecodeFitParams,
 ) -> Result<Vec<ChannelFit>, AlignError> {
-    if frames.width() != measured.width() || frames.height() != measured.height() {
-        return Err(AlignError::FrameShape {
-            frames_w: frames.width(),
-            frames_h: frames.height(),
-            btf_w: measured.width(),
-            btf_h: measured.height(),
-        });
-    }
-    if let Some(texel) = (0..frames.texels()).find(|&j| frames.raw(j).iter().any(|x| !x.is_finite())) {
-        return Err(AlignError::BadFrame { texel });
-    }
-    let d = Decodes::new(frames, measured.views(), measured.lights(), local);
+    super::reparam::check(measured.width(), measured.height(), frames)?;
+    let d = Decodes::new(frames, (measured.views(), measured.lights()), local);
     let n = measured.texels();
     assert_eq!(init.len(), base.len(), "one aligned and one base set per channel");
     for (f, g) in init.iter().zip(&base) {
@@ -308,7 +239,7 @@ impl Model<'_> {
         for (t, &c) in uj[..self.sh.k].iter().enumerate() {
             s.iter_mut().zip(&p[self.sh.range(t)]).for_each(|(x, y)| *x += c * y);
         }
-        self.d.decode(j, s, tmp, out);
+        self.d.per[j].decode(s, tmp, out);
         for (g, &c) in uj[self.sh.k..].iter().enumerate() {
             out.iter_mut().zip(&p[self.sh.range(self.sh.k + g)]).for_each(|(x, y)| *x += c * y);
         }
@@ -318,7 +249,7 @@ impl Model<'_> {
     /// with residual-like `r`, to `acc`.
     fn back_project(&self, j: usize, uj: &[f64], r: &[f64], tmp: &mut [f64], back: &mut [f64], acc: &mut [f64]) {
         if self.sh.k > 0 {
-            self.d.encode_t(j, r, tmp, back);
+            self.d.per[j].encode_t(r, tmp, back);
             for (t, &c) in uj[..self.sh.k].iter().enumerate() {
                 acc[self.sh.range(t)].iter_mut().zip(back.iter()).for_each(|(x, y)| *x += c * y);
             }
@@ -344,7 +275,7 @@ fn coefficients(b: &[f32], d: &Decodes, sh: Shape, comps: &[f64], u: &mut [f64])
             let mut tmp = vec![0.0; d.nv * d.ml];
             let mut dec = vec![0.0; kc * a];
             for t in 0..sh.k {
-                d.decode(j, &comps[sh.range(t)], &mut tmp, &mut dec[t * a..(t + 1) * a]);
+                d.per[j].decode(&comps[sh.range(t)], &mut tmp, &mut dec[t * a..(t + 1) * a]);
             }
             for t in sh.k..kc {
                 dec[t * a..(t + 1) * a].copy_from_slice(&comps[sh.range(t)]);
@@ -400,7 +331,7 @@ fn components(b: &[f32], d: &Decodes, sh: Shape, u: &[f64], steps: usize, comps:
         len,
         || (),
         |j, _, acc| {
-            let g = if sh.k > 0 { d.gram_diagonal(j) } else { vec![] };
+            let g = if sh.k > 0 { d.per[j].gram_diagonal() } else { vec![] };
             for t in 0..kc {
                 let c = u[j * kc + t] * u[j * kc + t];
                 if t < sh.k {

@@ -62,7 +62,7 @@ pub fn original_sampling(local: &Sampling) -> Option<Sampling> {
     (!s.is_empty() && local_sampling(&s).directions() == local.directions()).then_some(s)
 }
 
-fn check(width: usize, height: usize, frames: &Frames) -> Result<(), AlignError> {
+pub(super) fn check(width: usize, height: usize, frames: &Frames) -> Result<(), AlignError> {
     if frames.width() != width || frames.height() != height {
         return Err(AlignError::FrameShape {
             frames_w: frames.width(),
@@ -80,14 +80,14 @@ fn check(width: usize, height: usize, frames: &Frames) -> Result<(), AlignError>
 /// Row-sparse interpolation: row `k` reads `tri` at `r points[k]`, a few
 /// weighted samples (three inside a triangle).
 #[derive(Clone, Debug)]
-pub(crate) struct Interp {
-    pub cols: usize,
+struct Interp {
+    cols: usize,
     offsets: Vec<u32>,
     entries: Vec<(u32, f64)>,
 }
 
 impl Interp {
-    pub fn new(tri: &Triangulation, points: &Sampling, r: &Mat3) -> Self {
+    fn new(tri: &Triangulation, points: &Sampling, r: &Mat3) -> Self {
         let mut offsets = vec![0u32];
         let mut entries = Vec::with_capacity(3 * points.len());
         for v in points.vectors() {
@@ -97,12 +97,12 @@ impl Interp {
         Interp { cols: tri.sampling().len(), offsets, entries }
     }
 
-    pub fn rows(&self) -> usize {
+    fn rows(&self) -> usize {
         self.offsets.len() - 1
     }
 
     #[inline]
-    pub fn row(&self, k: usize) -> &[(u32, f64)] {
+    fn row(&self, k: usize) -> &[(u32, f64)] {
         &self.entries[self.offsets[k] as usize..self.offsets[k + 1] as usize]
     }
 
@@ -114,6 +114,81 @@ impl Interp {
             }
         }
         m
+    }
+}
+
+/// The decode of one texel with frame `R`: the local-frame data read at
+/// `R^T w` for every measured view and light direction `w`, i.e.
+/// `B = Q_v A Q_l^T`, applied sparsely (a few weights per row).
+#[derive(Clone, Debug)]
+pub(crate) struct TexelDecode {
+    qv: Interp,
+    ql: Interp,
+}
+
+impl TexelDecode {
+    /// `local` triangulates the aligned samplings, `measured` are the
+    /// directions decoded; lights share the views' rows when both agree.
+    pub fn new(local: (&Triangulation, &Triangulation), measured: (&Sampling, &Sampling), r: &Mat3) -> Self {
+        let rt = transpose(r);
+        let qv = Interp::new(local.0, measured.0, &rt);
+        let same = measured.0.directions() == measured.1.directions()
+            && local.0.sampling().directions() == local.1.sampling().directions();
+        let ql = if same { qv.clone() } else { Interp::new(local.1, measured.1, &rt) };
+        TexelDecode { qv, ql }
+    }
+
+    /// Measured views and lights.
+    pub fn measured(&self) -> (usize, usize) {
+        (self.qv.rows(), self.ql.rows())
+    }
+
+    /// `out = Q_v s Q_l^T` (`s` is `mv x ml`, `tmp` `nv x ml`, `out` `nv x nl`).
+    pub fn decode(&self, s: &[f64], tmp: &mut [f64], out: &mut [f64]) {
+        let ((nv, nl), ml) = (self.measured(), self.ql.cols);
+        for v in 0..nv {
+            let t = &mut tmp[v * ml..(v + 1) * ml];
+            t.fill(0.0);
+            for &(i, w) in self.qv.row(v) {
+                t.iter_mut().zip(&s[i as usize * ml..(i as usize + 1) * ml]).for_each(|(a, b)| *a += w * b);
+            }
+            for (l, x) in out[v * nl..(v + 1) * nl].iter_mut().enumerate() {
+                *x = self.ql.row(l).iter().map(|&(i, w)| w * t[i as usize]).sum();
+            }
+        }
+    }
+
+    /// `out = Q_v^T r Q_l` (`r` is `nv x nl`, `tmp` `nv x ml`, `out` `mv x ml`).
+    pub fn encode_t(&self, r: &[f64], tmp: &mut [f64], out: &mut [f64]) {
+        let ((nv, nl), ml) = (self.measured(), self.ql.cols);
+        out.fill(0.0);
+        for v in 0..nv {
+            let t = &mut tmp[v * ml..(v + 1) * ml];
+            t.fill(0.0);
+            for (l, &x) in r[v * nl..(v + 1) * nl].iter().enumerate() {
+                for &(i, w) in self.ql.row(l) {
+                    t[i as usize] += w * x;
+                }
+            }
+            for &(i, w) in self.qv.row(v) {
+                out[i as usize * ml..(i as usize + 1) * ml].iter_mut().zip(t.iter()).for_each(|(a, b)| *a += w * b);
+            }
+        }
+    }
+
+    /// The diagonal of `Q_v^T Q_v (x) Q_l^T Q_l`, as `mv x ml`.
+    pub fn gram_diagonal(&self) -> Vec<f64> {
+        let diag = |q: &Interp| {
+            let mut d = vec![0.0; q.cols];
+            for k in 0..q.rows() {
+                for &(i, w) in q.row(k) {
+                    d[i as usize] += w * w;
+                }
+            }
+            d
+        };
+        let (dv, dl) = (diag(&self.qv), diag(&self.ql));
+        dv.iter().flat_map(|a| dl.iter().map(move |b| a * b)).collect()
     }
 }
 
@@ -226,18 +301,18 @@ pub fn restore(aligned: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
     let original = |s: &Sampling| original_sampling(s).ok_or(AlignError::LocalSampling { got: s.len() });
     let (views, lights) = (&original(aligned.views())?, &original(aligned.lights())?);
     let (from_v, from_l) = (Triangulation::new(aligned.views()), Triangulation::new(aligned.lights()));
-    let (mv, ml) = (aligned.views().len(), aligned.lights().len());
-    let (nv, nl) = (views.len(), lights.len());
+    let (ml, nv, nl) = (aligned.lights().len(), views.len(), lights.len());
     let (channels, texels) = (aligned.channels(), aligned.texels());
     let per: Vec<Vec<f32>> = (0..texels)
         .into_par_iter()
         .map(|j| {
-            let rt = transpose(&frames.rotation(j));
-            let (qv, ql) = (interp_matrix(&from_v, views, &rt), interp_matrix(&from_l, lights, &rt));
+            let d = TexelDecode::new((&from_v, &from_l), (views, lights), &frames.rotation(j));
+            let (mut tmp, mut b) = (vec![0.0; nv * ml], vec![0.0; nv * nl]);
             let mut out = vec![0.0f32; channels * nv * nl];
             for c in 0..channels {
-                let b = &qv * matrix(aligned.reflectance(c, j), mv, ml) * ql.transpose();
-                put(&b, &mut out[c * nv * nl..(c + 1) * nv * nl]);
+                let a: Vec<f64> = aligned.reflectance(c, j).iter().map(|&x| x as f64).collect();
+                d.decode(&a, &mut tmp, &mut b);
+                out[c * nv * nl..(c + 1) * nv * nl].iter_mut().zip(&b).for_each(|(o, &x)| *o = x as f32);
             }
             out
         })
