@@ -19,7 +19,7 @@ pub struct DecorrelateParams {
     pub model: ColourModel,
 }
 
-fn pca() -> ColourModel {
+pub(super) fn pca() -> ColourModel {
     ColourModel::Pca
 }
 

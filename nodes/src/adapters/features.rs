@@ -6,6 +6,7 @@
 
 use super::analogy::NoParams;
 use super::common::{source, BTF_TYPES};
+use super::factorize::pca;
 use crate::align::decode_fit::{factorize_through_frames, DecodeFitParams};
 use crate::align::{add_base, align_btf, reparameterize, restore, AlignParams, Frames};
 use crate::btf::DEFAULT_MEMORY_BUDGET;
@@ -156,10 +157,6 @@ pub struct FactorizeAlignedParams {
     /// Iterations of the refinement through the decode.
     #[serde(default)]
     pub fit: DecodeFitParams,
-}
-
-fn pca() -> ColourModel {
-    ColourModel::Pca
 }
 
 impl Node for FactorizeAligned {

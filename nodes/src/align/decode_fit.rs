@@ -433,11 +433,19 @@ fn none_in(btf: &Btf) -> Factorized {
     }
 }
 
-/// `template` with the given per-channel factors.
-fn with_factors(template: &Factorized, factors: &[ChannelFactors], method: String) -> Factorized {
+/// `template` with the given per-channel factors, its method `label` and their ranks.
+fn with_factors<'a>(
+    template: &Factorized,
+    factors: impl Iterator<Item = &'a ChannelFactors>,
+    label: &str,
+) -> Factorized {
     let (n, m) = (template.texels(), template.angular());
-    let blocks = factors.iter().map(|f| ChannelBlocks::whole(Block::from_factors(n, m, f.k, &f.spatial, &f.angular)));
-    Factorized { method, repr: Repr::Blocks(blocks.collect()), ..template.clone() }
+    let (mut blocks, mut ranks) = (Vec::new(), Vec::new());
+    for f in factors {
+        blocks.push(ChannelBlocks::whole(Block::from_factors(n, m, f.k, &f.spatial, &f.angular)));
+        ranks.push(f.k);
+    }
+    Factorized { method: format!("{label}, components={ranks:?}"), repr: Repr::Blocks(blocks), ..template.clone() }
 }
 
 /// Decorrelates `measured` (the colour transform is fitted on it) and
@@ -481,26 +489,15 @@ pub fn factorize_through_frames(
     let aligned = super::reparameterize(&rest, frames)?;
     drop(rest);
     let initial = factorize_btf(&aligned, &d.transform, &global(rank - measured_rank))?;
-    let base_init = global_factors(&base);
-    let fits = fit_hybrid_through_decode(
-        &d.btf,
-        frames,
-        (aligned.views(), aligned.lights()),
-        global_factors(&initial),
-        base_init,
-        fit,
-    )?;
-    let ranks: Vec<usize> = fits.iter().map(|f| f.factors.k).collect();
-    let aligned_factors: Vec<ChannelFactors> = fits.iter().map(|f| f.factors.clone()).collect();
-    let refined = with_factors(&initial, &aligned_factors, format!("global through frames, components={ranks:?}"));
+    let local = (aligned.views(), aligned.lights());
+    let fits = fit_hybrid_through_decode(&d.btf, frames, local, global_factors(&initial), global_factors(&base), fit)?;
+    let refined = with_factors(&initial, fits.iter().map(|f| &f.factors), "global through frames");
     // The base decodes by the linear part of the transform, so both parts add up.
     let linear = crate::decorrelate::ColourTransform { mean: [0.0; 3], ..d.transform.clone() };
     let base = if measured_rank > 0 { Factorized { transform: linear, ..base } } else { base };
-    let factors: Vec<ChannelFactors> = fits.iter().map(|f| f.base.clone()).collect();
-    let ranks: Vec<usize> = factors.iter().map(|f| f.k).collect();
-    let refined_base = with_factors(&base, &factors, format!("global in the measured frame, components={ranks:?}"));
-    let (initial, base) = ((initial, base), refined_base);
-    Ok(ThroughFrames { initial, refined, base, rms: fits.into_iter().map(|f| f.rms).collect() })
+    let refined_base = with_factors(&base, fits.iter().map(|f| &f.base), "global in the measured frame");
+    let rms = fits.into_iter().map(|f| f.rms).collect();
+    Ok(ThroughFrames { initial: (initial, base), refined, base: refined_base, rms })
 }
 
 #[cfg(test)]

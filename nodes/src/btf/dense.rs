@@ -27,7 +27,6 @@ impl Btf {
         [width, height, views, lights, channels, 4].iter().fold(1u64, |acc, &d| acc.saturating_mul(d as u64))
     }
 
-    /// A zero BTF, refusing shapes whose storage exceeds `budget_bytes`.
     /// Every sample of `src` (a compressed BTF, say), refusing it if it
     /// exceeds `budget_bytes`.
     pub fn from_source(src: &dyn super::BtfSource, budget_bytes: u64) -> Result<Self, BtfError> {
@@ -49,6 +48,7 @@ impl Btf {
         Ok(out)
     }
 
+    /// A zero BTF, refusing shapes whose storage exceeds `budget_bytes`.
     pub fn zeros(
         width: usize,
         height: usize,

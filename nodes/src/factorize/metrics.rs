@@ -49,9 +49,15 @@ pub fn rmse(original: &Btf, f: &Factorized) -> (f64, f64) {
             }
         });
     }
-    let per: f64 = sq.iter().map(|s| (s / m as f64).sqrt()).sum();
-    let total: f64 = sq.iter().sum();
-    (per / (n * ch) as f64, (total / (n * ch * m) as f64).sqrt())
+    from_squares(&sq, m)
+}
+
+/// RMSE (mean over reflectance functions of their RMS) and plain RMS from
+/// the squared error of every reflectance function of `m` samples.
+fn from_squares(sq: &[f64], m: usize) -> (f64, f64) {
+    let rmse = sq.iter().map(|s| (s / m as f64).sqrt()).sum::<f64>() / sq.len().max(1) as f64;
+    let rms = (sq.iter().sum::<f64>() / (sq.len() * m).max(1) as f64).sqrt();
+    (rmse, rms)
 }
 
 /// RMSE (dissertation definition), plain RMS error and PSNR (peak = largest
@@ -69,8 +75,7 @@ pub fn dense_errors(original: &Btf, other: &Btf) -> Result<(f64, f64, f64), crat
         .zip(other.data().par_chunks(m))
         .map(|(a, b)| a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum())
         .collect();
-    let rmse = sq.iter().map(|s| (s / m as f64).sqrt()).sum::<f64>() / sq.len().max(1) as f64;
-    let rms = (sq.iter().sum::<f64>() / original.data().len().max(1) as f64).sqrt();
+    let (rmse, rms) = from_squares(&sq, m);
     let peak = original.data().iter().fold(0f32, |a, x| a.max(x.abs())) as f64;
     Ok((rmse, rms, psnr(peak, rms)))
 }
