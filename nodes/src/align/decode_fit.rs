@@ -501,7 +501,7 @@ pub fn factorize_through_frames(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::align::{local_sampling, reparameterize, restore};
     use crate::sh::wigner::euler_zyz;
@@ -531,21 +531,42 @@ mod tests {
         (restore(&a, &frames).unwrap(), frames)
     }
 
-    fn svd_init(aligned: &Btf, k: usize) -> Vec<ChannelFactors> {
-        let (n, m) = (aligned.texels(), aligned.angular());
-        let mat = nalgebra::DMatrix::from_fn(n, m, |i, j| aligned.channel(0)[i * m + j] as f64);
-        let svd = mat.svd(true, true);
-        let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-        // nalgebra sorts singular values in decreasing order.
-        let spatial = (0..n * k).map(|i| u[(i / k, i % k)] * svd.singular_values[i % k]).collect();
-        let angular = (0..m * k).map(|i| vt[(i % k, i / k)]).collect();
-        vec![ChannelFactors { k, spatial, angular }]
+    /// Rank-`r` truncated SVD factors (`U S`, `V`) of every channel's texel x angular matrix.
+    pub(crate) fn svd_factors(btf: &Btf, r: usize) -> Vec<ChannelFactors> {
+        let (t, a) = (btf.texels(), btf.angular());
+        (0..btf.channels())
+            .map(|c| {
+                let m = nalgebra::DMatrix::from_fn(t, a, |i, j| btf.channel(c)[i * a + j] as f64);
+                let svd = m.svd(true, true);
+                let (u, vt, sv) = (svd.u.unwrap(), svd.v_t.unwrap(), svd.singular_values);
+                let mut order: Vec<usize> = (0..sv.len()).collect();
+                order.sort_by(|&i, &j| sv[j].total_cmp(&sv[i]));
+                order.truncate(r);
+                let k = order.len();
+                let spatial = (0..t * k).map(|i| u[(i / k, order[i % k])] * sv[order[i % k]]).collect();
+                let angular = (0..a * k).map(|i| vt[(order[i % k], i / k)]).collect();
+                ChannelFactors { k, spatial, angular }
+            })
+            .collect()
+    }
+
+    impl ChannelFactors {
+        /// The `rows x cols` matrix `spatial angular^T`, row-major.
+        pub(crate) fn product(&self, rows: usize, cols: usize) -> Vec<f32> {
+            let k = self.k;
+            (0..rows * cols)
+                .map(|x| {
+                    let (i, j) = (x / cols, x % cols);
+                    (0..k).map(|t| self.spatial[i * k + t] * self.angular[j * k + t]).sum::<f64>() as f32
+                })
+                .collect()
+        }
     }
 
     fn fit(b: &Btf, f: &Frames, k: usize, iterations: usize) -> ChannelFit {
         let a = reparameterize(b, f).unwrap();
         let p = DecodeFitParams { iterations, cg_iterations: 8 };
-        fit_through_decode(b, f, (a.views(), a.lights()), svd_init(&a, k), &p).unwrap().remove(0)
+        fit_through_decode(b, f, (a.views(), a.lights()), svd_factors(&a, k), &p).unwrap().remove(0)
     }
 
     #[test]
@@ -582,17 +603,16 @@ mod tests {
         }
         let a = reparameterize(&b, &f).unwrap();
         let p = DecodeFitParams { iterations: 8, cg_iterations: 8 };
-        let aligned = fit_through_decode(&b, &f, (a.views(), a.lights()), svd_init(&a, 3), &p).unwrap().remove(0);
+        let aligned = fit_through_decode(&b, &f, (a.views(), a.lights()), svd_factors(&a, 3), &p).unwrap().remove(0);
         // Base from the SVD of the measured BTF, aligned part from the SVD of the aligned rest.
-        let base = svd_init(&b, 1);
+        let base = svd_factors(&b, 1);
         let mut rest = b.clone();
         let (n, m) = (b.texels(), b.angular());
-        for (i, x) in rest.data_mut().iter_mut().enumerate() {
-            *x -= (base[0].spatial[i / m] * base[0].angular[i % m]) as f32;
-        }
+        rest.data_mut().iter_mut().zip(base[0].product(n, m)).for_each(|(x, y)| *x -= y);
         let ra = reparameterize(&rest, &f).unwrap();
-        let hybrid =
-            fit_hybrid_through_decode(&b, &f, (a.views(), a.lights()), svd_init(&ra, 2), base, &p).unwrap().remove(0);
+        let hybrid = fit_hybrid_through_decode(&b, &f, (a.views(), a.lights()), svd_factors(&ra, 2), base, &p)
+            .unwrap()
+            .remove(0);
         let (e3, e21) = (*aligned.rms.last().unwrap(), *hybrid.rms.last().unwrap());
         eprintln!("3 aligned {:?}, 1 base + 2 aligned {:?}", aligned.rms, hybrid.rms);
         assert!(e21 < 0.7 * e3, "{e21} against {e3}");

@@ -3,6 +3,7 @@
 //! frame (tilted normal, tangent twisted by a cosine), sampled on a ring
 //! sampling; no shadows or parallax, so all variance comes from the frames.
 
+use super::decode_fit::tests::svd_factors;
 use super::*;
 use crate::sh::wigner::nearest_rotation;
 use crate::sh::wigner::{euler_zyz, mat_vec, rotation_angle};
@@ -67,24 +68,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Rank-`r` truncated SVD of every channel's texel x angular matrix.
 fn rank_r(btf: &Btf, r: usize) -> Btf {
-    let (t, a) = (btf.texels(), btf.angular());
     let mut out = btf.clone();
-    for c in 0..btf.channels() {
-        let m = nalgebra::DMatrix::from_fn(t, a, |i, j| btf.channel(c)[i * a + j] as f64);
-        let svd = m.svd(true, true);
-        let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-        let mut order: Vec<usize> = (0..svd.singular_values.len()).collect();
-        order.sort_by(|&i, &j| svd.singular_values[j].total_cmp(&svd.singular_values[i]));
-        let d = out.channel_mut(c);
-        d.iter_mut().for_each(|x| *x = 0.0);
-        for &k in order.iter().take(r) {
-            for i in 0..t {
-                let cf = u[(i, k)] * svd.singular_values[k];
-                for j in 0..a {
-                    d[i * a + j] += (cf * vt[(k, j)]) as f32;
-                }
-            }
-        }
+    for (c, f) in svd_factors(btf, r).iter().enumerate() {
+        out.channel_mut(c).copy_from_slice(&f.product(btf.texels(), btf.angular()));
     }
     out
 }
@@ -346,28 +332,6 @@ fn truth_rotations(n: &crate::Image, t: &crate::Image) -> Vec<Mat3> {
     frames
 }
 
-/// Rank-`r` SVD factors of every channel of `btf` (`U S`, `V`).
-fn svd_factors(btf: &Btf, r: usize) -> Vec<super::decode_fit::ChannelFactors> {
-    let (t, a) = (btf.texels(), btf.angular());
-    (0..btf.channels())
-        .map(|c| {
-            let m = nalgebra::DMatrix::from_fn(t, a, |i, j| btf.channel(c)[i * a + j] as f64);
-            let svd = m.svd(true, true);
-            let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-            let mut order: Vec<usize> = (0..svd.singular_values.len()).collect();
-            order.sort_by(|&i, &j| svd.singular_values[j].total_cmp(&svd.singular_values[i]));
-            let k = r.min(order.len());
-            let spatial = (0..t)
-                .flat_map(|i| order[..k].iter().map(move |&q| (i, q)))
-                .map(|(i, q)| u[(i, q)] * svd.singular_values[q])
-                .collect();
-            let angular =
-                (0..a).flat_map(|j| order[..k].iter().map(move |&q| (j, q))).map(|(j, q)| vt[(q, j)]).collect();
-            super::decode_fit::ChannelFactors { k, spatial, angular }
-        })
-        .collect()
-}
-
 /// RMSE of `kb` components in the measured frame and `r - kb` aligned,
 /// initialised from the SVD of the BTF and of its aligned residual, fitted jointly.
 fn hybrid_through_decode(btf: &Btf, frames: &Frames, r: usize, kb: usize) -> f64 {
@@ -377,40 +341,22 @@ fn hybrid_through_decode(btf: &Btf, frames: &Frames, r: usize, kb: usize) -> f64
         iterations: env("DIAG_ALS").map_or(12, |x| x as usize),
         cg_iterations: env("DIAG_CG").map_or(8, |x| x as usize),
     };
-    let base = rank_r(btf, kb);
+    let base = svd_factors(btf, kb);
+    let (n, a) = (btf.texels(), btf.angular());
     let mut resid = btf.clone();
-    resid.data_mut().iter_mut().zip(base.data()).for_each(|(x, b)| *x -= b);
-    let aligned = reparameterize(&resid, frames).unwrap();
-    let fits = fit_hybrid_through_decode(
-        btf,
-        frames,
-        (aligned.views(), aligned.lights()),
-        svd_factors(&aligned, r - kb),
-        svd_factors(btf, kb),
-        &p,
-    )
-    .unwrap();
-    let mut dec = aligned.clone();
-    let mut sum = btf.clone();
-    for (c, f) in fits.iter().enumerate() {
-        let (k, m) = (f.factors.k, aligned.angular());
-        for (i, row) in dec.channel_mut(c).chunks_mut(m).enumerate() {
-            for (j, x) in row.iter_mut().enumerate() {
-                *x = (0..k).map(|t| f.factors.spatial[i * k + t] * f.factors.angular[j * k + t]).sum::<f64>() as f32;
-            }
-        }
+    for (c, f) in base.iter().enumerate() {
+        resid.channel_mut(c).iter_mut().zip(f.product(n, a)).for_each(|(x, b)| *x -= b);
     }
-    let back = restore(&dec, frames).unwrap();
-    let a = btf.angular();
+    let aligned = reparameterize(&resid, frames).unwrap();
+    let local = (aligned.views(), aligned.lights());
+    let fits = fit_hybrid_through_decode(btf, frames, local, svd_factors(&aligned, r - kb), base, &p).unwrap();
+    let mut dec = aligned.clone();
     for (c, f) in fits.iter().enumerate() {
-        let kb = f.base.k;
-        let src = back.channel(c).to_vec();
-        for (i, row) in sum.channel_mut(c).chunks_mut(a).enumerate() {
-            for (j, x) in row.iter_mut().enumerate() {
-                *x = src[i * a + j]
-                    + (0..kb).map(|t| f.base.spatial[i * kb + t] * f.base.angular[j * kb + t]).sum::<f64>() as f32;
-            }
-        }
+        dec.channel_mut(c).copy_from_slice(&f.factors.product(n, aligned.angular()));
+    }
+    let mut sum = restore(&dec, frames).unwrap();
+    for (c, f) in fits.iter().enumerate() {
+        sum.channel_mut(c).iter_mut().zip(f.base.product(n, a)).for_each(|(x, b)| *x += b);
     }
     rmse(&sum, btf)
 }
@@ -532,34 +478,4 @@ fn diag_polish_at_truth() {
             rotation_angle(&mat_mul(&transpose(&tg), &from_truth.rotation)).to_degrees()
         );
     }
-}
-
-#[test]
-#[ignore = "diagnostic: dumps the compression cases to $DIAG_DUMP for prototyping"]
-fn diag_dump_compression_cases() {
-    let dir = std::path::PathBuf::from(std::env::var("DIAG_DUMP").unwrap_or("/tmp/aligndump".into()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let put = |name: &str, v: &[f64]| {
-        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-        std::fs::write(dir.join(name), bytes).unwrap();
-    };
-    let (btf, truth, _) = synth_case();
-    let (frames, _) = align_btf(&btf, &diag_params()).unwrap();
-    let (g, gtruth) = gravel_case_with_truth(12);
-    let (gframes, _) = align_btf(&g, &diag_params()).unwrap();
-    put("gravel_truth.f64", &gtruth.iter().flat_map(|r| r.concat()).collect::<Vec<_>>());
-    for (label, b, f) in [("synth", &btf, &frames), ("gravel", &g, &gframes)] {
-        put(&format!("{label}_btf.f64"), &b.data().iter().map(|&x| x as f64).collect::<Vec<_>>());
-        let rot: Vec<f64> = (0..f.texels()).flat_map(|j| f.rotation(j).concat()).collect();
-        put(&format!("{label}_frames.f64"), &rot);
-        put(&format!("{label}_dirs.f64"), &b.views().vectors().concat());
-        eprintln!(
-            "{label}: {} x {} texels, {} channels, {} dirs",
-            b.width(),
-            b.height(),
-            b.channels(),
-            b.views().len()
-        );
-    }
-    put("synth_truth.f64", &truth.iter().flat_map(|r| r.concat()).collect::<Vec<_>>());
 }
