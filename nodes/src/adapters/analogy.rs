@@ -3,8 +3,12 @@
 //! that makes a source follow an edited feature image) and `ApplyMap` /
 //! `ApplyMapImage` (gather a BTF or any per-texel map through it).
 
-use crate::analogy::{apply_to_btf, apply_to_image, btf_features, prepare_source, synthesize, AnalogyParams};
+use super::common::{dense, source, unwrap_any, AnyBtf, BTF_TYPES};
+use crate::analogy::{apply_to_btf, apply_to_dfmf, apply_to_factorized, apply_to_image, apply_to_source};
+use crate::analogy::{btf_features, btf_features_factors, prepare_source, synthesize, AnalogyParams};
 use crate::analogy::{BtfFeatureMethod, CoordMap, SourceIndex, SourceParams};
+use crate::factorize::Factorized;
+use crate::formats::Dfmf;
 use crate::{Btf, Image};
 use meso_engine::{Ctx, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
@@ -23,12 +27,15 @@ impl Node for BtfFeatures {
     const KIND: &'static str = "BtfFeatures";
     const VERSION: u32 = 1;
     const DOC: &'static str = "Reduce a BTF to a multi-channel feature image (PCA, frontal view, greedy images)";
-    const INPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "a dense BTF")];
+    const INPUTS: &'static [Port] = &[Port::new("btf", BTF_TYPES, "a BTF (any source)")];
     const OUTPUTS: &'static [Port] = &[Port::new("image", &["Image"], "per-texel feature vectors")];
     type Params = BtfFeaturesParams;
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let img = btf_features(ctx.input::<Btf>("btf")?, &p.method, p.seed)?;
+        let img = match btf_features_factors(source(ctx, "btf")?, &p.method, ctx.memory_budget()) {
+            Some(img) => img?,
+            None => btf_features(dense(ctx, "btf")?.as_ref(), &p.method, p.seed)?,
+        };
         ctx.output("image", img);
         Ok(())
     }
@@ -94,16 +101,36 @@ pub struct ApplyMap;
 
 impl Node for ApplyMap {
     const KIND: &'static str = "ApplyMap";
-    const VERSION: u32 = 1;
-    const DOC: &'static str = "Gather a BTF's reflectance functions through a CoordMap (the edited BTF, no refit)";
+    // 2: any source; a global factorization or DFMF stays factorized (its
+    //    spatial coefficient rows are gathered); the output is an `AnyBtf`.
+    const VERSION: u32 = 2;
+    const DOC: &'static str = "Gather a BTF's reflectance functions through a CoordMap (the edited BTF, no refit; \
+                               a factorized BTF stays factorized)";
     const INPUTS: &'static [Port] =
-        &[Port::new("map", &["CoordMap"], "from Analogy"), Port::new("btf", &["Btf"], "the source BTF")];
-    const OUTPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "the edited BTF, at the map's size")];
+        &[Port::new("map", &["CoordMap"], "from Analogy"), Port::new("btf", BTF_TYPES, "the source BTF")];
+    const OUTPUTS: &'static [Port] = &[Port::new(
+        "btf",
+        &["AnyBtf"],
+        "the edited BTF at the map's size: factorized for a global factorization or DFMF, else dense",
+    )];
     type Params = NoParams;
 
     fn run(_: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let btf = apply_to_btf(ctx.input::<CoordMap>("map")?, ctx.input::<Btf>("btf")?)?;
-        ctx.output("btf", btf);
+        let map = ctx.input::<CoordMap>("map")?;
+        let v = unwrap_any(ctx.value("btf").ok_or_else(|| NodeError::new("input `btf` is not connected"))?);
+        let any = v.as_any();
+        let out = if let Some(b) = any.downcast_ref::<Btf>() {
+            AnyBtf::new(apply_to_btf(map, b)?)
+        } else if let Some(d) = any.downcast_ref::<Dfmf>() {
+            AnyBtf::new(apply_to_dfmf(map, d)?)
+        } else if let Some(f) =
+            any.downcast_ref::<Factorized>().map(|f| apply_to_factorized(map, f)).transpose()?.flatten()
+        {
+            AnyBtf::new(f)
+        } else {
+            AnyBtf::new(apply_to_source(map, source(ctx, "btf")?, ctx.memory_budget())?)
+        };
+        ctx.output("btf", out);
         Ok(())
     }
 }

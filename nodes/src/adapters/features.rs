@@ -5,11 +5,12 @@
 //! through that decode).
 
 use super::analogy::NoParams;
-use super::common::{source, BTF_TYPES};
+use super::common::{dense, dense_opt, densify_within, over_budget, source, BTF_TYPES};
 use super::factorize::pca;
 use crate::align::decode_fit::{factorize_through_frames, DecodeFitParams};
-use crate::align::{add_base, align_btf, reparameterize, restore, AlignParams, Frames};
-use crate::btf::DEFAULT_MEMORY_BUDGET;
+use crate::align::{
+    add_base, align_btf, local_sampling, reparameterize_within, restore, AlignParams, Frames, REPARAM_LAMBDA,
+};
 use crate::decorrelate::ColourModel;
 use crate::factorize::dense_errors;
 use crate::height::{height_features, HeightParams};
@@ -26,7 +27,7 @@ impl Node for Height {
     const VERSION: u32 = 1;
     const DOC: &'static str =
         "Height map, mesh normals and occlusion SH of a BTF by photometric stereo and integration";
-    const INPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "a dense BTF")];
+    const INPUTS: &'static [Port] = &[Port::new("btf", BTF_TYPES, "a BTF (any source, densified within the budget)")];
     const OUTPUTS: &'static [Port] = &[
         Port::new("features", &["Image"], "channels height nx ny nz occ_sh*"),
         Port::new("photometric", &["Image"], "photometric-stereo normals, albedo and samples used"),
@@ -39,7 +40,7 @@ impl Node for Height {
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let f = height_features(ctx.input::<Btf>("btf")?, p)?;
+        let f = height_features(dense(ctx, "btf")?.as_ref(), p)?;
         ctx.output("features", f.features);
         ctx.output("photometric", f.photometric);
         ctx.output("metrics", f.metrics);
@@ -56,7 +57,7 @@ impl Node for Align {
     //    samplings with one more ring (`local_sampling`).
     const VERSION: u32 = 3;
     const DOC: &'static str = "Per-texel local frames by spherical correlation, and the BTF reparameterized into them";
-    const INPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "a dense BTF")];
+    const INPUTS: &'static [Port] = &[Port::new("btf", BTF_TYPES, "a BTF (any source, densified within the budget)")];
     const OUTPUTS: &'static [Port] = &[
         Port::new("frames", &["Frames"], "per-texel rotations"),
         Port::new(
@@ -73,11 +74,22 @@ impl Node for Align {
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let btf = ctx.input::<Btf>("btf")?;
+        let src = source(ctx, "btf")?;
+        let (lv, ll) = (local_sampling(src.views()).len(), local_sampling(src.lights()).len());
+        let aligned_bytes = Btf::bytes_needed(src.width(), src.height(), lv, ll, src.channels());
+        let input_bytes = if src.storage() == crate::btf::Storage::Dense {
+            0
+        } else {
+            Btf::bytes_needed(src.width(), src.height(), src.views().len(), src.lights().len(), src.channels())
+        };
+        if aligned_bytes.saturating_add(input_bytes) > ctx.memory_budget() {
+            return Err(over_budget(ctx, "the input and the aligned BTF", aligned_bytes.saturating_add(input_bytes)));
+        }
+        let btf = dense(ctx, "btf")?;
         let started = Instant::now();
-        let (frames, a) = align_btf(btf, p)?;
+        let (frames, a) = align_btf(&btf, p)?;
         let frames_seconds = started.elapsed().as_secs_f64();
-        let aligned = reparameterize(btf, &frames)?;
+        let aligned = reparameterize_within(&btf, &frames, REPARAM_LAMBDA, ctx.memory_budget() - input_bytes)?;
         let mut m = Metrics::new();
         m.set("frames_seconds", frames_seconds);
         m.set("reparameterize_seconds", started.elapsed().as_secs_f64() - frames_seconds);
@@ -102,7 +114,7 @@ impl Node for Unalign {
     const INPUTS: &'static [Port] = &[
         Port::new("btf", BTF_TYPES, "Align's aligned BTF, or a factorization of it"),
         Port::new("frames", &["Frames"], "Align's frames"),
-        Port::new("reference", &["Btf"], "the BTF that was aligned: adds the errors against it").optional(),
+        Port::new("reference", BTF_TYPES, "the BTF that was aligned: adds the errors against it").optional(),
         Port::new("base", BTF_TYPES, "FactorizeAligned's components in the measured frame: added").optional(),
     ];
     const OUTPUTS: &'static [Port] = &[
@@ -114,18 +126,15 @@ impl Node for Unalign {
     fn run(_: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
         let started = Instant::now();
         let frames = ctx.input::<Frames>("frames")?;
-        // A dense input is read in place; a factorization is decoded once.
-        let mut out = match ctx.input::<Btf>("btf") {
-            Ok(dense) => restore(dense, frames)?,
-            Err(_) => restore(&Btf::from_source(source(ctx, "btf")?, DEFAULT_MEMORY_BUDGET)?, frames)?,
-        };
-        if ctx.value("base").is_some() {
-            add_base(&mut out, &Btf::from_source(source(ctx, "base")?, DEFAULT_MEMORY_BUDGET)?)?;
+        // A dense input is read in place; any other is decoded once within the budget.
+        let mut out = restore(dense(ctx, "btf")?.as_ref(), frames)?;
+        if let Some(base) = dense_opt(ctx, "base")? {
+            add_base(&mut out, &base)?;
         }
         let mut m = Metrics::new();
         m.set("restore_seconds", started.elapsed().as_secs_f64());
-        if let Some(r) = ctx.input_opt::<Btf>("reference")? {
-            let (rmse, rms, psnr) = dense_errors(r, &out)?;
+        if let Some(r) = dense_opt(ctx, "reference")? {
+            let (rmse, rms, psnr) = dense_errors(&r, &out)?;
             m.set("rmse", rmse).set("rms_error", rms).set("psnr_db", psnr);
         }
         ctx.output("btf", out);
@@ -167,7 +176,7 @@ impl Node for FactorizeAligned {
     const DOC: &'static str =
         "Global factorization of a BTF in its local frames, fitted so that its decode through Unalign is closest";
     const INPUTS: &'static [Port] = &[
-        Port::new("btf", &["Btf"], "the measured BTF (the one Align aligned)"),
+        Port::new("btf", BTF_TYPES, "the measured BTF (the one Align aligned; densified within the budget)"),
         Port::new("frames", &["Frames"], "Align's frames"),
     ];
     const OUTPUTS: &'static [Port] = &[
@@ -192,15 +201,26 @@ impl Node for FactorizeAligned {
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let btf = ctx.input::<Btf>("btf")?;
+        let src = source(ctx, "btf")?;
+        let measured =
+            Btf::bytes_needed(src.width(), src.height(), src.views().len(), src.lights().len(), src.channels());
+        let (lv, ll) = (local_sampling(src.views()).len(), local_sampling(src.lights()).len());
+        let aligned = Btf::bytes_needed(src.width(), src.height(), lv, ll, src.channels());
+        // the measured BTF, its decorrelated copy and residual, the aligned residual
+        let needed = measured.saturating_mul(3).saturating_add(aligned);
+        if needed > ctx.memory_budget() {
+            return Err(over_budget(ctx, "the fit through the decode", needed));
+        }
+        let btf = dense(ctx, "btf")?;
+        let btf: &Btf = &btf;
         let frames = ctx.input::<Frames>("frames")?;
         let started = Instant::now();
         let t = factorize_through_frames(btf, frames, p.colour, p.rank, p.measured_rank, p.solver, p.seed, &p.fit)?;
         let fit_seconds = started.elapsed().as_secs_f64();
         let mut m = Metrics::new();
         for ((aligned, base), suffix) in [((&t.initial.0, &t.initial.1), "_svd"), ((&t.refined, &t.base), "")] {
-            let mut back = restore(&Btf::from_source(aligned, DEFAULT_MEMORY_BUDGET)?, frames)?;
-            add_base(&mut back, &Btf::from_source(base, DEFAULT_MEMORY_BUDGET)?)?;
+            let mut back = restore(&densify_within(ctx, aligned, "factorized")?, frames)?;
+            add_base(&mut back, &densify_within(ctx, base, "base")?)?;
             let (rmse, rms, psnr) = dense_errors(btf, &back)?;
             m.set(&format!("rmse{suffix}"), rmse).set(&format!("rms_error{suffix}"), rms);
             m.set(&format!("psnr_db{suffix}"), psnr);

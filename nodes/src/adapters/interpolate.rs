@@ -3,17 +3,14 @@
 //! blend can decode from). Inputs whose weight falls below the threshold
 //! are declared unused, so the engine never computes what only they need.
 
+use super::common::{as_source, BTF_TYPES};
 use crate::analogy::CoordMap;
-use crate::factorize::Factorized;
 use crate::interpolate::{
-    blend_aligned, blend_naive, resolve_weights, Aligned, Contribution, DbParams, MaterialDb, Reflectance,
-    WeightOptions, WeightSpec,
+    blend_aligned, blend_naive, resolve_weights, Aligned, Contribution, DbParams, MaterialDb, WeightOptions, WeightSpec,
 };
-use crate::Btf;
+use crate::BtfSource;
 use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port, Value};
 use serde::{Deserialize, Serialize};
-
-const MATERIAL_TYPES: &[&str] = &["Btf", "Factorized"];
 
 /// How the inputs are blended.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -74,7 +71,7 @@ impl Node for Interpolate {
     const DOC: &'static str =
         "Blend several BTFs aligned to one feature map by their analogy maps (or naively); low weights are left out";
     const INPUTS: &'static [Port] = &[
-        Port::new("btfs", MATERIAL_TYPES, "the materials (dense or factorized), one per weight; or give `db`")
+        Port::new("btfs", BTF_TYPES, "the materials (dense or factorized), one per weight; or give `db`")
             .many()
             .optional(),
         Port::new("db", &["MaterialDb"], "a shared compressed database of the materials, instead of `btfs`").optional(),
@@ -111,7 +108,7 @@ impl Node for Interpolate {
         let db = ctx.input_opt::<MaterialDb>("db")?;
         let btfs = ctx.values("btfs");
         let db_materials: Vec<_>;
-        let materials: Vec<&dyn Reflectance> = match db {
+        let materials: Vec<&dyn BtfSource> = match db {
             Some(_) if !btfs.is_empty() => return Err(NodeError::new("give either `btfs` or `db`, not both")),
             Some(db) => {
                 if db.materials() != p.count() {
@@ -122,7 +119,7 @@ impl Node for Interpolate {
                     )));
                 }
                 db_materials = kept.iter().map(|c| db.material(c.index)).collect::<Result<_, _>>()?;
-                db_materials.iter().map(|m| m as &dyn Reflectance).collect()
+                db_materials.iter().map(|m| m as &dyn BtfSource).collect()
             }
             None => {
                 // The engine dropped the skipped ones: the rest are the kept materials, in order.
@@ -171,15 +168,8 @@ fn expect_kept(port: &str, got: usize, want: usize) -> Result<(), NodeError> {
     Ok(())
 }
 
-fn reflectance(v: &Value) -> Result<&dyn Reflectance, NodeError> {
-    let any = v.as_any();
-    if let Some(b) = any.downcast_ref::<Btf>() {
-        return Ok(b);
-    }
-    if let Some(f) = any.downcast_ref::<Factorized>() {
-        return Ok(f);
-    }
-    Err(NodeError::new(format!("input `btfs` holds a {}, not a BTF", v.type_name())))
+fn reflectance(v: &Value) -> Result<&dyn BtfSource, NodeError> {
+    as_source(v).ok_or_else(|| NodeError::new(format!("input `btfs` holds a {}, not a BTF", v.type_name())))
 }
 
 pub struct MaterialDbNode;
@@ -190,7 +180,7 @@ impl Node for MaterialDbNode {
     const DOC: &'static str =
         "Shared compressed database of related BTFs (per-material SVD, inter-material clustering, per-cluster PCA)";
     const INPUTS: &'static [Port] =
-        &[Port::new("btfs", MATERIAL_TYPES, "the materials: same channels and samplings, any sizes").many()];
+        &[Port::new("btfs", BTF_TYPES, "the materials: same channels and samplings, any sizes").many()];
     const OUTPUTS: &'static [Port] = &[
         Port::new("db", &["MaterialDb"], "the database"),
         Port::new(
@@ -206,7 +196,7 @@ impl Node for MaterialDbNode {
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let materials: Vec<&dyn Reflectance> = ctx.values("btfs").iter().map(reflectance).collect::<Result<_, _>>()?;
+        let materials: Vec<&dyn BtfSource> = ctx.values("btfs").iter().map(reflectance).collect::<Result<_, _>>()?;
         let (db, r) = MaterialDb::build_with_report(&materials, p)?;
         let mut m = Metrics::new();
         m.set("shared_bytes", r.shared_bytes as f64)

@@ -1,13 +1,12 @@
 //! Nodes `LoadBtf`, `LoadDfmf` and `SaveBtf`: BTF containers and image
 //! archives in and out (the formats themselves live in `crate::formats`).
 
-use super::common::BTF_TYPES;
+use super::common::{as_source, unwrap_any, AnyBtf, BTF_TYPES};
 use crate::factorize::Factorized;
 use crate::formats::{
-    encode_bdif, encode_dfmf, read_angle_archive, read_bdif, read_dfmf, read_image_stack, ArchiveOptions, BtfMeta,
-    ColorModel, DfmfChannel, DfmfParts, Factors, Scalar,
+    encode_dfmf, read_angle_archive, read_dfmf, read_image_stack, write_bdif_source, ArchiveOptions, BdifFile, BtfMeta,
+    ColorModel, Dfmf, DfmfChannel, DfmfParts, Factors, Scalar, Signature,
 };
-use crate::Btf;
 use meso_engine::{Ctx, FileInput, Metrics, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -35,10 +34,14 @@ fn extension(p: &Path) -> String {
 
 impl Node for LoadBtf {
     const KIND: &'static str = "LoadBtf";
-    const VERSION: u32 = 1;
-    const DOC: &'static str = "Load a dense BTF: Bonn BDIF .btf, UBO2003/ATRIUM .zip, or an image-stack manifest .ron";
+    // 2: a BDIF file is read on demand (file-backed, not densified) and a
+    //    DFMF file loads factorized; the output is an `AnyBtf`.
+    const VERSION: u32 = 2;
+    const DOC: &'static str = "Load a BTF: Bonn BDIF .btf read on demand, DFMF .btf factorized, \
+                               UBO2003/ATRIUM .zip or image-stack manifest .ron densified within the memory budget";
     const INPUTS: &'static [Port] = &[];
-    const OUTPUTS: &'static [Port] = &[Port::new("btf", &["Btf"], "the dense BTF")];
+    const OUTPUTS: &'static [Port] =
+        &[Port::new("btf", &["AnyBtf"], "the BTF: file-backed (BDIF), factorized (DFMF) or dense (images)")];
     type Params = LoadBtfParams;
 
     fn check(p: &Self::Params) -> Result<(), ParamError> {
@@ -57,13 +60,26 @@ impl Node for LoadBtf {
         let mut opts = ArchiveOptions { budget_bytes: ctx.memory_budget(), ..ArchiveOptions::default() };
         opts.read.srgb_8bit = p.srgb;
         let btf = match extension(&path).as_str() {
-            "btf" => read_bdif(&path, ctx.memory_budget())?.0,
-            "zip" => read_angle_archive(&path, &opts)?,
-            _ => read_image_stack(&path, &opts)?,
+            "btf" => match bonn_signature(&path)? {
+                Signature::Dfmf => AnyBtf::new(read_dfmf(&path)?),
+                _ => AnyBtf::new(BdifFile::open(&path)?),
+            },
+            "zip" => AnyBtf::new(read_angle_archive(&path, &opts)?),
+            _ => AnyBtf::new(read_image_stack(&path, &opts)?),
         };
         ctx.output("btf", btf);
         Ok(())
     }
+}
+
+/// The container kind of a Bonn `.btf` from its first bytes.
+fn bonn_signature(path: &Path) -> Result<Signature, NodeError> {
+    use std::io::Read;
+    let mut prefix = Vec::with_capacity(16);
+    std::fs::File::open(path)
+        .and_then(|f| f.take(16).read_to_end(&mut prefix))
+        .map_err(|e| NodeError::new(format!("{}: {e}", path.display())))?;
+    Ok(Signature::parse(&prefix).map_err(|e| NodeError::new(format!("{}: {e}", path.display())))?.0)
 }
 
 pub struct LoadDfmf;
@@ -106,10 +122,13 @@ pub struct SaveBtfParams {
 
 impl Node for SaveBtf {
     const KIND: &'static str = "SaveBtf";
-    const VERSION: u32 = 1;
-    const DOC: &'static str = "Save a BTF as a Bonn .btf: dense as BDIF, a global factorization as DFMF";
+    // 2: saves any BTF source: DFMF for global factorizations and DFMF
+    //    inputs (edited or not), BDIF for the rest, written chunk by chunk.
+    const VERSION: u32 = 2;
+    const DOC: &'static str =
+        "Save any BTF as a Bonn .btf: a global factorization or DFMF as DFMF, anything else as BDIF";
     const INPUTS: &'static [Port] = &[Port::new("btf", BTF_TYPES, "what to save")];
-    const OUTPUTS: &'static [Port] = &[Port::new("metrics", &["Metrics"], "bytes written")];
+    const OUTPUTS: &'static [Port] = &[Port::new("metrics", &["Metrics"], "bytes written, dfmf (1) or bdif (0)")];
     type Params = SaveBtfParams;
 
     fn check(p: &Self::Params) -> Result<(), ParamError> {
@@ -121,27 +140,85 @@ impl Node for SaveBtf {
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let v = ctx.value("btf").ok_or_else(|| NodeError::new("input `btf` is not connected"))?.clone();
+        let v = unwrap_any(ctx.value("btf").ok_or_else(|| NodeError::new("input `btf` is not connected"))?).clone();
         let any = v.as_any();
-        let bytes = if let Some(b) = any.downcast_ref::<Btf>() {
-            let written = encode_bdif(b, &BtfMeta::rgb())?;
-            ctx.write_file(&p.path, &written)?;
-            written.len()
+        let dfmf = if let Some(d) = any.downcast_ref::<Dfmf>() {
+            Some(encode_dfmf(d.parts())?)
         } else if let Some(f) = any.downcast_ref::<Factorized>() {
-            let parts = dfmf_parts(f).ok_or_else(|| {
-                NodeError::new("only a global factorization can be saved as DFMF; save a dense BTF or choose Global")
-            })?;
-            let written = encode_dfmf(&parts)?;
-            ctx.write_file(&p.path, &written)?;
-            written.len()
+            dfmf_parts(f).map(|parts| encode_dfmf(&parts)).transpose()?
         } else {
-            return Err(NodeError::new(format!("cannot save a {} to `{}`", v.type_name(), p.path.display())));
+            None
+        };
+        let is_dfmf = dfmf.is_some();
+        let bytes = match dfmf {
+            Some(written) => {
+                ctx.write_file(&p.path, &written)?;
+                written.len() as u64
+            }
+            None => {
+                let src =
+                    as_source(&v).ok_or_else(|| NodeError::new(format!("cannot save a {} as a BTF", v.type_name())))?;
+                let meta = match any.downcast_ref::<BdifFile>() {
+                    Some(f) => f.meta().clone(),
+                    None if src.channels() == 3 => BtfMeta::rgb(),
+                    None => {
+                        let names: Vec<String> = (0..src.channels()).map(|c| format!("c{c}")).collect();
+                        BtfMeta::with_channels(&names.iter().map(String::as_str).collect::<Vec<_>>())
+                    }
+                };
+                let size = 2 * (src.texel_count() * src.channels() * src.angular_count()) as u64;
+                if size <= ctx.memory_budget() / 2 {
+                    let mut written = Vec::with_capacity(size as usize + (1 << 16));
+                    write_bdif_source(&mut written, src, &meta)?;
+                    ctx.write_file(&p.path, &written)?;
+                    written.len() as u64
+                } else {
+                    write_streamed(ctx, &p.path, |w| write_bdif_source(w, src, &meta))?
+                }
+            }
         };
         let mut m = Metrics::new();
-        m.set("bytes", bytes as f64);
+        m.set("bytes", bytes as f64).set("dfmf", if is_dfmf { 1.0 } else { 0.0 });
         ctx.output("metrics", m);
         Ok(())
     }
+}
+
+/// Writes an output file through `write` into a temporary file beside it,
+/// renamed into place when complete (a reader never sees half a file), for
+/// files larger than half the memory budget; memory is whatever `write` buffers.
+fn write_streamed(
+    ctx: &Ctx,
+    rel: &Path,
+    write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> Result<(), crate::formats::FormatError>,
+) -> Result<u64, NodeError> {
+    use std::io::Write;
+    let path = ctx.output_path(rel);
+    let fail = |e: &dyn std::fmt::Display| NodeError::new(format!("cannot write {}: {e}", path.display()));
+    let dir = path.parent().ok_or_else(|| fail(&"no parent directory"))?;
+    std::fs::create_dir_all(dir).map_err(|e| fail(&e))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default(),
+        std::process::id()
+    ));
+    let result = (|| {
+        let f = std::fs::File::create(&tmp).map_err(|e| fail(&e))?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
+        write(&mut w).map_err(|e| fail(&e))?;
+        w.flush().map_err(|e| fail(&e))?;
+        let f = w.into_inner().map_err(|e| fail(&e.error().to_string()))?;
+        f.sync_all().map_err(|e| fail(&e))?;
+        let len = f.metadata().map_err(|e| fail(&e))?.len();
+        std::fs::rename(&tmp, &path).map_err(|e| fail(&e))?;
+        Ok(len)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    // not in `Ctx::written` (the engine has no call to record a file it did
+    // not write itself), so the run report does not list it
+    result
 }
 
 /// The DFMF form of a global factorization: half-float factors, the colour
@@ -182,7 +259,7 @@ mod tests {
     use crate::decorrelate::{decorrelate, ColourModel};
     use crate::factorize::{factorize, FactorizeParams, Method, Rank};
     use crate::formats::read_dfmf_bytes;
-    use crate::{BtfSource, Sampling};
+    use crate::{Btf, BtfSource, Sampling};
 
     /// The exported DFMF decodes to what the factorization decodes, in every
     /// colour model DFMF can express, to half-float precision.

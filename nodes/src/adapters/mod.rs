@@ -13,6 +13,8 @@ pub mod image;
 pub mod interpolate;
 pub mod io;
 pub mod render;
+#[cfg(test)]
+mod strategies;
 pub mod synth;
 
 pub use self::image::describe_file;
@@ -25,6 +27,8 @@ pub fn register(reg: &mut meso_engine::Registry) {
     reg.register_decoder("Factorized", crate::factorize::Factorized::decode_value);
     reg.register_decoder("Frames", crate::align::Frames::decode_value);
     reg.register_decoder("Dfmf", crate::formats::Dfmf::decode_value);
+    reg.register_decoder("BdifFile", crate::formats::BdifFile::decode_value);
+    reg.register_decoder("AnyBtf", common::AnyBtf::decode_value);
     reg.register_decoder("CrackPattern", crate::crack::CrackPattern::decode_value);
     reg.register_decoder("CoordMap", crate::analogy::CoordMap::decode_value);
     reg.register_decoder("AnalogySource", crate::analogy::SourceIndex::decode_value);

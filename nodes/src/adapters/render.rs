@@ -12,7 +12,7 @@ pub struct Render;
 impl Node for Render {
     const KIND: &'static str = "Render";
     const VERSION: u32 = 1;
-    const DOC: &'static str = "Preview render of a dense or compressed BTF on a plane or a sphere";
+    const DOC: &'static str = "Preview render of any BTF (dense, compressed, file-backed) on a plane or a sphere";
     const INPUTS: &'static [Port] = &[Port::new("btf", BTF_TYPES, "what to render")];
     const OUTPUTS: &'static [Port] = &[Port::new("image", &["Image"], "linear RGB render")];
     type Params = RenderParams;
@@ -22,7 +22,12 @@ impl Node for Render {
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
-        let img = render(source(ctx, "btf")?, p)?;
+        let src = source(ctx, "btf")?;
+        let img = render(src, p)?;
+        if src.storage() == crate::btf::Storage::File && img.data().iter().any(|x| x.is_nan()) {
+            // a file-backed source decodes a failed read as NaN
+            return Err(NodeError::new(format!("{}: reading the BTF file failed during the render", ctx.node_name())));
+        }
         ctx.output("image", img);
         Ok(())
     }

@@ -33,7 +33,9 @@ pub mod window;
 
 pub use correlate::{ShFactors, So3Grid};
 pub use frames::Frames;
-pub use reparam::{add_base, local_sampling, original_sampling, reparameterize, restore};
+pub use reparam::{
+    add_base, local_sampling, original_sampling, reparameterize, reparameterize_within, restore, REPARAM_LAMBDA,
+};
 pub use window::{SampleWindow, SampledFactors};
 
 use crate::rng::Rng;

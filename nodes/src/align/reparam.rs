@@ -233,13 +233,19 @@ fn put(m: &DMatrix<f64>, dst: &mut [f32]) {
 /// The BTF expressed in the texels' local frames, on the
 /// [`local_sampling`]s of its view and light samplings.
 pub fn reparameterize(btf: &Btf, frames: &Frames) -> Result<Btf, AlignError> {
-    reparameterize_regularized(btf, frames, REPARAM_LAMBDA)
+    reparameterize_within(btf, frames, REPARAM_LAMBDA, DEFAULT_MEMORY_BUDGET)
 }
 
 /// [`reparameterize`] with an explicit `lambda > 0`. Solved per texel in the
 /// eigenbases of the decode's `Q_v^T Q_v` and `Q_l^T Q_l`:
 /// `A = U_v [(U_v^T (Q_v^T B Q_l + lambda P_v B P_l^T) U_l) / (s_v s_l^T + lambda)] U_l^T`.
 pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Result<Btf, AlignError> {
+    reparameterize_within(btf, frames, lambda, DEFAULT_MEMORY_BUDGET)
+}
+
+/// [`reparameterize_regularized`] refusing an output over `budget` bytes
+/// before allocating it.
+pub fn reparameterize_within(btf: &Btf, frames: &Frames, lambda: f64, budget: u64) -> Result<Btf, AlignError> {
     check(btf.width(), btf.height(), frames)?;
     let (views, lights) = (btf.views(), btf.lights());
     let (lv, ll) = (local_sampling(views), local_sampling(lights));
@@ -250,8 +256,8 @@ pub fn reparameterize_regularized(btf: &Btf, frames: &Frames, lambda: f64) -> Re
     let same = views.directions() == lights.directions();
     let (channels, texels) = (btf.channels(), btf.texels());
     let needed = Btf::bytes_needed(btf.width(), btf.height(), mv, ml, channels);
-    if needed > DEFAULT_MEMORY_BUDGET {
-        return Err(crate::BtfError::OverBudget { needed, budget: DEFAULT_MEMORY_BUDGET }.into());
+    if needed > budget {
+        return Err(crate::BtfError::OverBudget { needed, budget }.into());
     }
     let per: Vec<Vec<f32>> = (0..texels)
         .into_par_iter()

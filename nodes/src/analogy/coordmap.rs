@@ -4,7 +4,9 @@
 //! of the material identically.
 
 use super::AnalogyError;
-use crate::btf::Btf;
+use crate::btf::{Btf, BtfSource};
+use crate::factorize::{Block, ChannelBlocks, Factorized, Repr};
+use crate::formats::{Dfmf, Factors};
 use crate::image::Image;
 use meso_engine::codec::{Reader, Writer};
 use meso_engine::{CodecError, Data, Value};
@@ -125,6 +127,79 @@ pub fn apply_to_btf(map: &CoordMap, src: &Btf) -> Result<Btf, AnalogyError> {
         data.extend(apply_to_rows(map, src.channel(c), src.angular())?);
     }
     Ok(Btf::from_data(map.width, map.height, src.channels(), src.views().clone(), src.lights().clone(), data)?)
+}
+
+/// The texels of any source gathered through `map` into a dense BTF
+/// (refused before allocating over `budget` bytes): one texel-chunk read
+/// per output texel, so a file-backed source is read once, texel by texel.
+pub fn apply_to_source(map: &CoordMap, src: &dyn BtfSource, budget: u64) -> Result<Btf, AnalogyError> {
+    map.check_source(src.width(), src.height(), "BTF to gather")?;
+    let (c, m) = (src.channels(), src.angular_count());
+    let mut out = Btf::zeros(map.width, map.height, c, src.views().clone(), src.lights().clone(), budget)?;
+    let mut row = vec![0f32; c * m];
+    for j in 0..map.width * map.height {
+        src.read_texels(map.source_index(j), 1, &mut row)?;
+        for ch in 0..c {
+            out.reflectance_mut(ch, j).copy_from_slice(&row[ch * m..(ch + 1) * m]);
+        }
+    }
+    Ok(out)
+}
+
+/// A global factorization gathered through `map`: each output texel takes
+/// its source texel's spatial coefficient rows; the angular factors, the
+/// colour transform and so every decoded value are unchanged (an edit of
+/// the compressed BTF without refitting, dissertation ch. 8). `None` for
+/// block-wise and Tucker factorizations, whose spatial structure a gather
+/// does not preserve.
+pub fn apply_to_factorized(map: &CoordMap, f: &Factorized) -> Result<Option<Factorized>, AnalogyError> {
+    map.check_source(f.width, f.height, "BTF to gather")?;
+    let Repr::Blocks(chans) = &f.repr else { return Ok(None) };
+    if !chans.iter().all(|c| c.row_clusters == 1 && c.col_clusters == 1) {
+        return Ok(None);
+    }
+    let n = map.width * map.height;
+    let chans = chans
+        .iter()
+        .map(|cb| {
+            let b = &cb.blocks[0];
+            let k = b.rank;
+            let mut spatial = Vec::with_capacity(n * k);
+            for j in 0..n {
+                let s = cb.row_local[map.source_index(j)] as usize;
+                spatial.extend_from_slice(&b.spatial[s * k..(s + 1) * k]);
+            }
+            ChannelBlocks::whole(Block { rows: n, spatial, ..b.clone() })
+        })
+        .collect();
+    Ok(Some(Factorized {
+        width: map.width,
+        height: map.height,
+        repr: Repr::Blocks(chans),
+        method: format!("{} gathered", f.method),
+        ..f.clone()
+    }))
+}
+
+/// A DFMF gathered through `map`: its `SV` rows (and per-texel rotations,
+/// if it has them) are gathered, `U` and the colour model are kept.
+pub fn apply_to_dfmf(map: &CoordMap, d: &Dfmf) -> Result<Dfmf, AnalogyError> {
+    map.check_source(d.width(), d.height(), "BTF to gather")?;
+    let mut parts = d.parts().clone();
+    let (n, texels) = (map.width * map.height, d.width() * d.height());
+    for ch in &mut parts.channels {
+        let k = ch.k;
+        ch.sv = match &ch.sv {
+            Factors::F32(v) => Factors::F32((0..n).flat_map(|j| v[map.source_index(j) * k..][..k].to_vec()).collect()),
+            Factors::F64(v) => Factors::F64((0..n).flat_map(|j| v[map.source_index(j) * k..][..k].to_vec()).collect()),
+        };
+    }
+    if parts.rotations.len() == texels && texels > 1 {
+        parts.rotations = (0..n).map(|j| parts.rotations[map.source_index(j)]).collect();
+    }
+    parts.width = map.width;
+    parts.height = map.height;
+    Dfmf::from_parts(parts).map_err(|e| AnalogyError::Format(format!("gathered DFMF: {e}")))
 }
 
 impl Data for CoordMap {

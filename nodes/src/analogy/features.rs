@@ -7,7 +7,7 @@
 
 use super::pca::pca_rows;
 use super::{check_image, AnalogyError};
-use crate::btf::Btf;
+use crate::btf::{Btf, BtfSource};
 use crate::image::Image;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -119,6 +119,66 @@ pub fn btf_features(btf: &Btf, method: &BtfFeatureMethod, seed: u64) -> Result<I
             Ok(Image::from_data(btf.width(), btf.height(), chosen.len() * c, data).with_names(names))
         }
     }
+}
+
+/// [`btf_features`] of any source. A low-rank source (a global
+/// factorization, a DFMF) takes `Pca` and `Frontal` on its factors: the
+/// PCA of the texel rows `[X_0 .. X_C]` is the SVD of `A [B_0; ..; B_C]^T`
+/// ([`crate::factorize::centred_svd`]), its scores the left vectors times the
+/// singular values: O((texels + C V L) K^2), no sample decoded. Signs of
+/// the components may differ from the dense path's (distances, and so
+/// analogies, do not see them). `None` when the source is not low-rank,
+/// the method is `Greedy` or the factors would exceed `budget`: then the
+/// caller densifies.
+pub fn btf_features_factors(
+    src: &dyn BtfSource,
+    method: &BtfFeatureMethod,
+    budget: u64,
+) -> Option<Result<Image, AnalogyError>> {
+    let (n, c, m, nl) = (src.texel_count(), src.channels(), src.angular_count(), src.lights().len());
+    if let (Some(lr), BtfFeatureMethod::Pca { components } | BtfFeatureMethod::Frontal { components }) =
+        (src.low_rank(), method)
+    {
+        if let Err(e) = count_param("components", *components) {
+            return Some(Err(e));
+        }
+        let rows: Vec<usize> = match method {
+            BtfFeatureMethod::Pca { .. } => (0..c * m).collect(),
+            _ => {
+                let v0 = src.views().nearest([0.0, 0.0, 1.0]);
+                (0..c).flat_map(|ch| (0..nl).map(move |l| ch * m + v0 * nl + l)).collect()
+            }
+        };
+        let frontal_raw = matches!(method, BtfFeatureMethod::Frontal { .. }) && rows.len() <= *components;
+        let kk = lr.channels.iter().map(|ch| ch.k).sum::<usize>() + 1;
+        if !frontal_raw && crate::factorize::Product::bytes(n, rows.len(), kk) <= budget {
+            let p = crate::factorize::Product::new(src, &lr);
+            let cm = faer::Mat::from_fn(rows.len(), kk, |i, k| p.b[rows[i] / m][(rows[i] % m, k)]);
+            let mut gram = faer::Mat::<f64>::zeros(kk, kk);
+            faer::linalg::matmul::matmul(
+                gram.as_mut(),
+                faer::Accum::Replace,
+                p.a.transpose(),
+                p.a.as_ref(),
+                1.0,
+                faer::Par::Seq,
+            );
+            let svd = crate::factorize::centred_svd(p.a.as_ref(), gram.as_ref(), cm.as_ref(), *components);
+            let Ok((left, s, _, _)) = svd else {
+                return Some(Err(AnalogyError::NoConvergence { what: "feature PCA on the factors" }));
+            };
+            let kk = s.len();
+            let mut data = vec![0f32; n * kk];
+            for (j, row) in data.chunks_mut(kk.max(1)).enumerate() {
+                for (t, o) in row.iter_mut().enumerate() {
+                    *o = (left[(j, t)] * s[t]) as f32;
+                }
+            }
+            let names: Vec<String> = (0..kk).map(|i| format!("p{i}")).collect();
+            return Some(Ok(Image::from_data(src.width(), src.height(), kk, data).with_names(names)));
+        }
+    }
+    None
 }
 
 /// Texels per parallel work item of the greedy selection (fixed, so sums are reproducible).

@@ -32,8 +32,10 @@ mod scenario;
 mod tests;
 
 pub use appearance::{appearance_space, AppearanceParams, AppearanceProjection};
-pub use coordmap::{apply_to_btf, apply_to_image, apply_to_rows, CoordMap};
-pub use features::{btf_features, height_features, BtfFeatureMethod};
+pub use coordmap::{
+    apply_to_btf, apply_to_dfmf, apply_to_factorized, apply_to_image, apply_to_rows, apply_to_source, CoordMap,
+};
+pub use features::{btf_features, btf_features_factors, height_features, BtfFeatureMethod};
 pub use pca::{pca_rows, Pca};
 pub use synthesis::{
     nearest_neighbour_transfer, prepare_source, synthesize, AnalogyParams, SearchMethod, SourceIndex, SourceParams,
@@ -60,6 +62,8 @@ pub enum AnalogyError {
     NoConvergence { what: &'static str },
     #[error("BTF: {0}")]
     Btf(#[from] crate::btf::BtfError),
+    #[error("{0}")]
+    Format(String),
 }
 
 /// Row-major index of (x, y) clamped into a `w x h` raster.

@@ -28,8 +28,12 @@ impl Btf {
     }
 
     /// Every sample of `src` (a compressed BTF, say), refusing it if it
-    /// exceeds `budget_bytes`.
+    /// exceeds `budget_bytes`: image by image for in-memory sources, in
+    /// texel chunks ([`super::densify`]) for file-backed ones.
     pub fn from_source(src: &dyn super::BtfSource, budget_bytes: u64) -> Result<Self, BtfError> {
+        if src.storage() == super::Storage::File {
+            return super::densify(src, budget_bytes);
+        }
         let (w, h, c) = (src.width(), src.height(), src.channels());
         let (nv, nl) = (src.views().len(), src.lights().len());
         let mut out = Self::zeros(w, h, c, src.views().clone(), src.lights().clone(), budget_bytes)?;
@@ -37,7 +41,7 @@ impl Btf {
         let mut image = vec![0f32; texels * c];
         for v in 0..nv {
             for l in 0..nl {
-                src.decode_image(v, l, &mut image);
+                src.read_image(v, l, &mut image)?;
                 for (j, px) in image.chunks_exact(c).enumerate() {
                     for (ch, &x) in px.iter().enumerate() {
                         out.data[(ch * texels + j) * nv * nl + v * nl + l] = x;
@@ -217,6 +221,25 @@ impl BtfSource for Btf {
                 out[j * ch + c] = plane[j * a + r];
             }
         }
+    }
+    fn resident_bytes(&self) -> u64 {
+        self.bytes()
+    }
+    /// Copies of contiguous slices.
+    fn read_texels(&self, start: usize, count: usize, out: &mut [f32]) -> Result<(), BtfError> {
+        let (a, ch) = (self.angular(), self.channels);
+        for t in 0..count {
+            for c in 0..ch {
+                out[(t * ch + c) * a..][..a].copy_from_slice(self.reflectance(c, start + t));
+            }
+        }
+        Ok(())
+    }
+    /// One copy.
+    fn read_rows(&self, channel: usize, start: usize, count: usize, out: &mut [f32]) -> Result<(), BtfError> {
+        let m = self.angular();
+        out.copy_from_slice(&self.channel(channel)[start * m..(start + count) * m]);
+        Ok(())
     }
 }
 

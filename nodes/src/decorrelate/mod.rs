@@ -240,6 +240,12 @@ fn fit_pca(btf: &Btf) -> Result<([f32; 3], [[f32; 3]; 3]), LinalgError> {
             *a += b;
         }
     }
+    pca_from_sums(&s, n)
+}
+
+/// Mean and principal axes from the sums of x, y, z and of their products
+/// (`[x, y, z, xx, xy, xz, yy, yz, zz]`) over `n` RGB triples.
+pub fn pca_from_sums(s: &[f64; 9], n: f64) -> Result<([f32; 3], [[f32; 3]; 3]), LinalgError> {
     let mean = [s[0] / n, s[1] / n, s[2] / n];
     let cov = |a: usize, b: usize, idx: usize| s[idx] / n - mean[a] * mean[b];
     let c = [
@@ -259,6 +265,119 @@ fn fit_pca(btf: &Btf) -> Result<([f32; 3], [[f32; 3]; 3]), LinalgError> {
         }
     }
     Ok(([mean[0] as f32, mean[1] as f32, mean[2] as f32], m))
+}
+
+/// The transform of `model` for a BTF behind any source: PCA sums over
+/// fixed texel chunks (one pass, f64, thread-count independent), other
+/// models need no pass. Refuses NaN/Inf samples with their location.
+pub fn fit_transform(src: &dyn crate::BtfSource, model: ColourModel) -> Result<ColourTransform, DecorrelateError> {
+    let ch = src.channels();
+    if model != ColourModel::Rgb && ch != 3 {
+        return Err(DecorrelateError::NeedsRgb { model, channels: ch });
+    }
+    let mut transform = ColourTransform::identity(ch);
+    transform.model = model;
+    if model != ColourModel::Pca {
+        return Ok(transform);
+    }
+    let (n, m) = (src.texel_count(), src.angular_count());
+    let chunk = ((16usize << 20) / (12 * m).max(1)).clamp(1, n.max(1));
+    let mut buf = vec![0f32; chunk * 3 * m];
+    let mut s = [0f64; 9];
+    for start in (0..n).step_by(chunk) {
+        let count = chunk.min(n - start);
+        src.read_texels(start, count, &mut buf[..count * 3 * m])?;
+        let (w, nl) = (src.width(), src.lights().len());
+        let part: Vec<[f64; 9]> = buf[..count * 3 * m]
+            .par_chunks(3 * m)
+            .enumerate()
+            .map(|(t, row)| {
+                let mut p = [0f64; 9];
+                for r in 0..m {
+                    let x = [row[r] as f64, row[m + r] as f64, row[2 * m + r] as f64];
+                    if let Some(channel) = x.iter().position(|v| !v.is_finite()) {
+                        let j = start + t;
+                        return Err(BtfError::NonFinite { channel, x: j % w, y: j / w, view: r / nl, light: r % nl });
+                    }
+                    p[0] += x[0];
+                    p[1] += x[1];
+                    p[2] += x[2];
+                    p[3] += x[0] * x[0];
+                    p[4] += x[0] * x[1];
+                    p[5] += x[0] * x[2];
+                    p[6] += x[1] * x[1];
+                    p[7] += x[1] * x[2];
+                    p[8] += x[2] * x[2];
+                }
+                Ok(p)
+            })
+            .collect::<Result<_, _>>()?;
+        for p in &part {
+            for (a, b) in s.iter_mut().zip(p) {
+                *a += b;
+            }
+        }
+    }
+    let (mean, matrix) = pca_from_sums(&s, (n * m) as f64)?;
+    transform.mean = mean;
+    transform.matrix = matrix;
+    Ok(transform)
+}
+
+/// A source seen through a colour transform's forward map (what the
+/// streaming factorization reads): each read reads the inner texel chunk.
+pub struct Transformed<'a> {
+    pub inner: &'a dyn crate::BtfSource,
+    pub transform: &'a ColourTransform,
+}
+
+impl crate::BtfSource for Transformed<'_> {
+    fn width(&self) -> usize {
+        self.inner.width()
+    }
+    fn height(&self) -> usize {
+        self.inner.height()
+    }
+    fn channels(&self) -> usize {
+        self.inner.channels()
+    }
+    fn views(&self) -> &crate::Sampling {
+        self.inner.views()
+    }
+    fn lights(&self) -> &crate::Sampling {
+        self.inner.lights()
+    }
+    fn decode(&self, v: usize, l: usize, x: usize, y: usize, out: &mut [f32]) {
+        self.inner.decode(v, l, x, y, out);
+        self.transform.forward(out);
+    }
+    fn decode_image(&self, v: usize, l: usize, out: &mut [f32]) {
+        self.inner.decode_image(v, l, out);
+        out.chunks_exact_mut(self.channels()).for_each(|px| self.transform.forward(px));
+    }
+    fn storage(&self) -> crate::btf::Storage {
+        self.inner.storage()
+    }
+    fn read_texels(&self, start: usize, count: usize, out: &mut [f32]) -> Result<(), BtfError> {
+        self.inner.read_texels(start, count, out)?;
+        let (c, m) = (self.channels(), self.angular_count());
+        if self.transform.model == ColourModel::Rgb {
+            return Ok(());
+        }
+        out[..count * c * m].par_chunks_mut(c * m).for_each(|row| {
+            let mut px = vec![0f32; c];
+            for r in 0..m {
+                for ch in 0..c {
+                    px[ch] = row[ch * m + r];
+                }
+                self.transform.forward(&mut px);
+                for ch in 0..c {
+                    row[ch * m + r] = px[ch];
+                }
+            }
+        });
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -408,6 +408,121 @@ impl BtfSource for Factorized {
     fn decode_image(&self, v: usize, l: usize, out: &mut [f32]) {
         self.decode_images(&[(v, l)], out);
     }
+    fn storage(&self) -> crate::btf::Storage {
+        crate::btf::Storage::Factorized
+    }
+    fn resident_bytes(&self) -> u64 {
+        // factors as f32 in memory: twice their stored halves
+        2 * self.stored_bytes()
+    }
+    /// O(C V L rank) per texel: global factorizations in one product per
+    /// channel and block of 256 texels, others texel by texel.
+    fn read_texels(&self, start: usize, count: usize, out: &mut [f32]) -> Result<(), crate::BtfError> {
+        let row = self.transform.channels * self.angular();
+        match global_blocks(self) {
+            Some(chans) => {
+                out[..count * row].par_chunks_mut(256 * row.max(1)).enumerate().for_each(|(b, o)| {
+                    let src: Vec<usize> = (0..o.len() / row).map(|t| start + b * 256 + t).collect();
+                    let mut acc = vec![0f64; o.len()];
+                    accumulate_global(self, chans, &src, 1.0, &mut acc);
+                    o.iter_mut().zip(&acc).for_each(|(d, a)| *d = *a as f32);
+                });
+            }
+            None => out[..count * row]
+                .par_chunks_mut(row.max(1))
+                .enumerate()
+                .for_each(|(t, o)| self.decode_reflectance(start + t, o)),
+        }
+        Ok(())
+    }
+    fn accumulate(&self, src: &[usize], weight: f64, acc: &mut [f64]) -> Result<(), crate::BtfError> {
+        match global_blocks(self) {
+            Some(chans) => accumulate_global(self, chans, src, weight, acc),
+            None => {
+                let row = self.transform.channels * self.angular();
+                let mut buf = vec![0f32; row];
+                for (t, &s) in src.iter().enumerate() {
+                    self.decode_reflectance(s, &mut buf);
+                    acc[t * row..][..row].iter_mut().zip(&buf).for_each(|(a, b)| *a += weight * *b as f64);
+                }
+            }
+        }
+        Ok(())
+    }
+    /// Global factorizations in a linear colour model (RGB, YUV, PCA).
+    fn low_rank(&self) -> Option<crate::btf::LowRank<'_>> {
+        let chans = global_blocks(self)?;
+        if self.transform.model == ColourModel::LogLumaChroma {
+            return None;
+        }
+        let c = self.transform.channels;
+        let (matrix, offset) = crate::btf::affine_map(c, |x| {
+            let mut px: Vec<f32> = x.iter().map(|v| *v as f32).collect();
+            self.transform.inverse(&mut px);
+            x.iter_mut().zip(&px).for_each(|(o, p)| *o = *p as f64);
+        });
+        let channels = chans
+            .iter()
+            .map(|cb| {
+                let b = &cb.blocks[0];
+                let k = b.rank;
+                let g: Vec<f32> = (0..b.cols * k).map(|i| b.scale[i % k] * b.angular[i]).collect();
+                crate::btf::LowRankChannel {
+                    k,
+                    spatial: std::borrow::Cow::Borrowed(&b.spatial[..]),
+                    angular: std::borrow::Cow::Owned(g),
+                    mean: std::borrow::Cow::Owned(Vec::new()),
+                }
+            })
+            .collect();
+        Some(crate::btf::LowRank { channels, matrix, offset, light_cos: None })
+    }
+}
+
+/// The global factorization of every channel (one block), if that is what `f` holds.
+pub(crate) fn global_blocks(f: &Factorized) -> Option<&[ChannelBlocks]> {
+    match &f.repr {
+        Repr::Blocks(ch) if ch.iter().all(|c| c.row_clusters == 1 && c.col_clusters == 1) => Some(ch),
+        _ => None,
+    }
+}
+
+/// Decodes the texels `src` of a globally factorized BTF with one product
+/// `S G^T` per channel (S: the gathered spatial rows, G: the scaled angular
+/// factors), undoes the colour transform and adds `weight` times the result.
+fn accumulate_global(f: &Factorized, chans: &[ChannelBlocks], src: &[usize], weight: f64, acc: &mut [f64]) {
+    use faer::linalg::matmul::matmul;
+    use faer::{Accum, MatMut, MatRef, Par};
+    let (m, c, n) = (f.angular(), f.transform.channels, src.len());
+    let mut dec = vec![0f32; c * n * m];
+    for (ci, cb) in chans.iter().enumerate() {
+        let b = &cb.blocks[0];
+        let k = b.rank;
+        if k == 0 {
+            continue;
+        }
+        let mut s = vec![0f32; n * k];
+        for (t, &j) in src.iter().enumerate() {
+            s[t * k..][..k].copy_from_slice(&b.spatial[cb.row_local[j] as usize * k..][..k]);
+        }
+        let g: Vec<f32> = (0..m * k).map(|i| b.scale[i % k] * b.angular[i]).collect();
+        let out = MatMut::from_row_major_slice_mut(&mut dec[ci * n * m..][..n * m], n, m);
+        let (sv, gv) = (MatRef::from_row_major_slice(&s, n, k), MatRef::from_row_major_slice(&g, m, k));
+        matmul(out, Accum::Replace, sv, gv.transpose(), 1.0f32, Par::Seq);
+    }
+    let mut px = vec![0f32; c];
+    for t in 0..n {
+        let row = &mut acc[t * c * m..][..c * m];
+        for r in 0..m {
+            for ci in 0..c {
+                px[ci] = dec[ci * n * m + t * m + r];
+            }
+            f.transform.inverse(&mut px);
+            for ci in 0..c {
+                row[ci * m + r] += weight * px[ci] as f64;
+            }
+        }
+    }
 }
 
 /// One DFMF channel: `(U row-major (V L) x k, SV row-major texels x k, k)`.

@@ -96,6 +96,23 @@ fn psnr(peak: f64, rms: f64) -> f64 {
 pub fn evaluate(original: &Btf, f: &Factorized, fit_seconds: f64, opts: &EvalOptions) -> Metrics {
     let (e, rms) = rmse(original, f);
     let peak = original.data().iter().fold(0f32, |a, x| a.max(x.abs())) as f64;
+    figures(e, rms, peak, f, fit_seconds, opts)
+}
+
+/// [`evaluate`] against any source, read in texel chunks with the
+/// factorization decoded chunk by chunk (no dense copy of either).
+pub fn evaluate_source(
+    original: &dyn BtfSource,
+    f: &Factorized,
+    fit_seconds: f64,
+    opts: &EvalOptions,
+) -> Result<Metrics, crate::BtfError> {
+    let (sq, peak) = super::source_squares(original, f)?;
+    let (e, rms) = from_squares(&sq, original.angular_count());
+    Ok(figures(e, rms, peak, f, fit_seconds, opts))
+}
+
+fn figures(e: f64, rms: f64, peak: f64, f: &Factorized, fit_seconds: f64, opts: &EvalOptions) -> Metrics {
     let mut out = Metrics::new();
     out.set("rmse", e);
     out.set("rms_error", rms);

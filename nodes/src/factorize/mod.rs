@@ -8,7 +8,8 @@
 //!   (spatial) and column (angular) partitions, or both (§4.4.2);
 //! * Tucker/HOSVD-ALS on the 3-mode (texels, views, lights) or 4-mode
 //!   (image rows, image columns, views, lights) tensor (§4.4.3);
-//! * a streaming global method for BTFs that do not fit in memory.
+//! * a streaming global method for BTFs that do not fit in memory, and the
+//!   global method of an already factorized BTF on its factors ([`refactor_low_rank`]).
 //!
 //! The result is a [`Factorized`] whose factors are half floats, and
 //! [`evaluate`] measures it as the dissertation does (RMSE per reflectance
@@ -16,11 +17,13 @@
 
 mod factorized;
 mod metrics;
+mod source;
 pub mod stream;
 mod tensor;
 
 pub use factorized::{local_indices, to_half, Block, ChannelBlocks, ChannelTucker, DfmfChannel, Factorized, Repr};
-pub use metrics::{dense_errors, evaluate, rmse, EvalOptions};
+pub use metrics::{dense_errors, evaluate, evaluate_source, rmse, EvalOptions};
+pub use source::{centred_svd, refactor_low_rank, source_squares, Product};
 pub use tensor::{Arrangement, TUCKER_TOL};
 
 use crate::decorrelate::{ColourTransform, Decorrelated};
@@ -96,6 +99,8 @@ pub enum FactorizeError {
     Btf(#[from] BtfError),
     #[error(transparent)]
     Linalg(#[from] LinalgError),
+    #[error(transparent)]
+    Decorrelate(#[from] crate::decorrelate::DecorrelateError),
     #[error("invalid parameter `{name}` = {value}: {reason}")]
     Param { name: &'static str, value: String, reason: &'static str },
     #[error("a storage budget of {budget} bytes is below the {minimum} bytes the channel means alone need")]

@@ -8,7 +8,7 @@
 use super::bin::{Bin, Out};
 use super::bonn::{self, BtfMeta, Signature};
 use super::FormatError;
-use crate::btf::Btf;
+use crate::btf::{Btf, BtfSource};
 use half::f16;
 use std::io::{Read, Write};
 use std::path::Path;
@@ -16,7 +16,27 @@ use std::path::Path;
 /// Scan lines per chunk written (btflib's value).
 const SCAN_LINES: usize = 4;
 
-fn read_from<R: Read>(r: &mut Bin<R>, prefix: &[u8], budget_bytes: u64) -> Result<(Btf, BtfMeta), FormatError> {
+/// The parts of a BDIF file before the texel data.
+pub(crate) struct Header {
+    pub common: bonn::Common,
+    pub scan: usize,
+    pub compression: u8,
+    pub mask: Vec<u8>,
+}
+
+impl Header {
+    /// Texels in stored order (x + W y): all, or the masked ones of a sparse file.
+    pub fn stored(&self) -> Vec<usize> {
+        let n = self.common.width * self.common.height;
+        if self.compression == 0 {
+            (0..n).collect()
+        } else {
+            (0..n).filter(|&j| self.mask[j] != 0).collect()
+        }
+    }
+}
+
+pub(crate) fn read_header<R: Read>(r: &mut Bin<R>, prefix: &[u8]) -> Result<Header, FormatError> {
     let common = bonn::read_common(r, prefix)?;
     if common.sig != Signature::Bdif {
         return Err(FormatError::WrongKind { expected: "BDIF", found: common.sig.tag().into() });
@@ -34,14 +54,18 @@ fn read_from<R: Read>(r: &mut Bin<R>, prefix: &[u8], budget_bytes: u64) -> Resul
     r.check_count("mask", texels, 1)?;
     let mask = r.bytes("mask", texels)?;
     let _rotations = bonn::read_rotations(r)?;
+    Ok(Header { common, scan, compression, mask })
+}
 
+fn read_from<R: Read>(r: &mut Bin<R>, prefix: &[u8], budget_bytes: u64) -> Result<(Btf, BtfMeta), FormatError> {
+    let header = read_header(r, prefix)?;
+    let stored = header.stored();
+    let (common, scan) = (header.common, header.scan);
+    let (w, h) = (common.width, common.height);
     let views = bonn::sampling(&common.views);
     let lights = bonn::sampling(&common.lights);
     let c = common.meta.channels();
     let per = (c * views.len() * lights.len()) as u64;
-    // texels in stored order x + W y (btflib's writer order for the mask)
-    let stored: Vec<usize> =
-        if compression == 0 { (0..w * h).collect() } else { (0..w * h).filter(|&j| mask[j] != 0).collect() };
     r.check_count("stored texels", stored.len() as u64, per * 2)?;
     let mut btf = Btf::zeros(w, h, c, views, lights, budget_bytes)?;
     let (nv, nl, t) = (btf.views().len(), btf.lights().len(), btf.texels());
@@ -103,10 +127,17 @@ pub fn read_bdif_bytes(bytes: &[u8], budget_bytes: u64) -> Result<(Btf, BtfMeta)
 /// names must match the BTF's channel count and its cosine flag must be off
 /// (the BTF holds values without the cosine factor).
 pub fn write_bdif(w: &mut impl Write, btf: &Btf, meta: &BtfMeta) -> Result<(), FormatError> {
-    if meta.channels() != btf.channels() {
+    write_bdif_source(w, btf, meta)
+}
+
+/// [`write_bdif`] of any source, read in chunks of [`SCAN_LINES`] scan
+/// lines: memory is one chunk (W x 4 texels) whatever the BTF's size.
+pub fn write_bdif_source(w: &mut impl Write, src: &dyn BtfSource, meta: &BtfMeta) -> Result<(), FormatError> {
+    let c = src.channels();
+    if meta.channels() != c {
         return Err(FormatError::Mismatch {
             what: "BDIF meta channel names vs BTF channels".into(),
-            expected: btf.channels() as u64,
+            expected: c as u64,
             found: meta.channels() as u64,
         });
     }
@@ -114,37 +145,47 @@ pub fn write_bdif(w: &mut impl Write, btf: &Btf, meta: &BtfMeta) -> Result<(), F
         return Err(FormatError::invalid("BDIF meta", "the cosine flag must be off when writing a dense BTF"));
     }
     let max = f16::MAX.to_f32();
-    if let Some(i) = btf.data().iter().position(|x| !x.is_finite() || x.abs() > max) {
-        return Err(FormatError::invalid(
-            "BDIF values",
-            format!("sample {} = {} is not representable as f16", i, btf.data()[i]),
-        ));
-    }
     let mut o = Out { w };
-    let (width, height, c) = (btf.width(), btf.height(), btf.channels());
-    bonn::write_common(&mut o, Signature::Bdif, meta, btf.views(), btf.lights(), width, height)?;
+    let (width, height) = (src.width(), src.height());
+    bonn::write_common(&mut o, Signature::Bdif, meta, src.views(), src.lights(), width, height)?;
     o.count("scan lines", SCAN_LINES)?;
     o.u8(0)?;
     o.bytes(&vec![1u8; width * height])?;
     bonn::write_rotations(&mut o, &[])?;
-    let (nv, nl) = (btf.views().len(), btf.lights().len());
-    let per = c * nv * nl;
-    let mut buf = Vec::with_capacity(per * 2);
-    let texels: Vec<usize> = (0..width * height).collect();
-    for chunk in texels.chunks(width * SCAN_LINES) {
-        o.count("chunk size", chunk.len() * per * 2)?;
-        for &j in chunk {
-            buf.clear();
-            for v in 0..nv {
-                for l in 0..nl {
-                    for ch in 0..c {
-                        let x = btf.reflectance(ch, j)[v * nl + l];
-                        buf.extend_from_slice(&f16::from_f32(x).to_le_bytes());
+    let (nv, nl) = (src.views().len(), src.lights().len());
+    let m = nv * nl;
+    let per = c * m;
+    let n = width * height;
+    let chunk = width * SCAN_LINES;
+    let mut vals = vec![0f32; chunk * per];
+    let mut buf = Vec::with_capacity(chunk * per * 2);
+    for start in (0..n).step_by(chunk) {
+        let count = chunk.min(n - start);
+        src.read_texels(start, count, &mut vals[..count * per])?;
+        o.count("chunk size", count * per * 2)?;
+        buf.clear();
+        for t in 0..count {
+            for r in 0..m {
+                for ch in 0..c {
+                    let x = vals[(t * c + ch) * m + r];
+                    if !x.is_finite() || x.abs() > max {
+                        let j = start + t;
+                        return Err(FormatError::invalid(
+                            "BDIF values",
+                            format!(
+                                "sample {x} at channel {ch}, texel ({}, {}), view {}, light {} is not representable as f16",
+                                j % width,
+                                j / width,
+                                r / nl,
+                                r % nl
+                            ),
+                        ));
                     }
+                    buf.extend_from_slice(&f16::from_f32(x).to_le_bytes());
                 }
             }
-            o.bytes(&buf)?;
         }
+        o.bytes(&buf)?;
     }
     Ok(())
 }

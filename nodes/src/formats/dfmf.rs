@@ -729,6 +729,99 @@ impl BtfSource for Dfmf {
                 .for_each(|(g, part)| self.decode_panels(isa, r, l, g * GROUP, part));
         }
     }
+
+    fn storage(&self) -> crate::btf::Storage {
+        crate::btf::Storage::Factorized
+    }
+    fn resident_bytes(&self) -> u64 {
+        let (r, c) = (self.parts.rows() as u64, self.parts.cols() as u64);
+        self.parts.channels.iter().map(|ch| (r + c) * ch.k as u64 * 8).sum()
+    }
+    /// One product per channel (O(count V L k)), then the colour model and
+    /// the cosine division per sample. Sums in a different order from
+    /// [`BtfSource::decode`], so values agree to f32 rounding, not bit for bit.
+    fn read_texels(&self, start: usize, count: usize, out: &mut [f32]) -> Result<(), crate::BtfError> {
+        let (c, m, nl) = (self.channels(), self.parts.rows(), self.parts.lights.len());
+        let mut plane = vec![0f32; c * count * m];
+        for ch in 0..c {
+            self.stored_rows(ch, start, count, &mut plane[ch * count * m..(ch + 1) * count * m]);
+        }
+        let p = &self.parts;
+        let mut d = vec![0f64; c];
+        for t in 0..count {
+            for r in 0..m {
+                for ch in 0..c {
+                    d[ch] = plane[(ch * count + t) * m + r] as f64;
+                }
+                p.color_model.apply(&p.color_mean, &p.color_matrix, &mut d);
+                let cos = if p.meta.cosine { self.light_cos[r % nl] as f64 } else { 1.0 };
+                for ch in 0..c {
+                    out[(t * c + ch) * m + r] = (d[ch] / cos) as f32;
+                }
+            }
+        }
+        Ok(())
+    }
+    /// Files in a linear colour model (RGB, YUV, PCA, YCoCg): `SV` is the
+    /// spatial factor and `U` the angular one.
+    fn low_rank(&self) -> Option<crate::btf::LowRank<'_>> {
+        use std::borrow::Cow;
+        let p = &self.parts;
+        if !matches!(p.color_model, ColorModel::Rgb | ColorModel::Yuv | ColorModel::Pca | ColorModel::YCoCg) {
+            return None;
+        }
+        let (matrix, offset) =
+            crate::btf::affine_map(self.channels(), |x| p.color_model.apply(&p.color_mean, &p.color_matrix, x));
+        fn cow(f: &Factors) -> Cow<'_, [f32]> {
+            match f {
+                Factors::F32(v) => Cow::Borrowed(&v[..]),
+                Factors::F64(v) => Cow::Owned(v.iter().map(|x| *x as f32).collect()),
+            }
+        }
+        let channels = p
+            .channels
+            .iter()
+            .map(|ch| crate::btf::LowRankChannel {
+                k: ch.k,
+                spatial: cow(&ch.sv),
+                angular: cow(&ch.u),
+                mean: Cow::Owned(Vec::new()),
+            })
+            .collect();
+        Some(crate::btf::LowRank { channels, matrix, offset, light_cos: p.meta.cosine.then(|| self.light_cos.clone()) })
+    }
+}
+
+impl Dfmf {
+    /// Channel `ch` of texels `start..start + count` before the colour
+    /// model, `out[t m + r]`: one product `SV_chunk U^T` (f32 for f16/f32
+    /// factors, f64 for f64 factors).
+    fn stored_rows(&self, ch: usize, start: usize, count: usize, out: &mut [f32]) {
+        let c = &self.parts.channels[ch];
+        let (m, k) = (self.parts.rows(), c.k);
+        if k == 0 {
+            out.fill(0.0);
+            return;
+        }
+        match (&c.u, &c.sv) {
+            (Factors::F32(u), Factors::F32(sv)) => {
+                use faer::linalg::matmul::matmul;
+                use faer::{Accum, MatMut, MatRef, Par};
+                let a = MatRef::from_row_major_slice(&sv[start * k..(start + count) * k], count, k);
+                let b = MatRef::from_row_major_slice(&u[..m * k], m, k);
+                let o = MatMut::from_row_major_slice_mut(&mut out[..count * m], count, m);
+                matmul(o, Accum::Replace, a, b.transpose(), 1.0f32, Par::rayon(0));
+            }
+            (uf, svf) => {
+                for t in 0..count {
+                    let j = start + t;
+                    for r in 0..m {
+                        out[t * m + r] = (0..k).map(|i| uf.get(r * k + i) * svf.get(j * k + i)).sum::<f64>() as f32;
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Reads the DFMF body after the common part; with `load` false the factor

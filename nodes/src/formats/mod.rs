@@ -22,6 +22,7 @@
 
 mod archive;
 mod bdif;
+mod bdif_file;
 mod bin;
 mod bonn;
 mod describe;
@@ -36,7 +37,8 @@ pub use archive::{
     read_angle_archive, read_angle_dir, read_image_stack, write_image_stack, ArchiveOptions, StackEntry, StackFormat,
     StackManifest,
 };
-pub use bdif::{encode_bdif, read_bdif, read_bdif_bytes, write_bdif};
+pub use bdif::{encode_bdif, read_bdif, read_bdif_bytes, write_bdif, write_bdif_source};
+pub use bdif_file::{BdifFile, FileIdentity};
 pub use bonn::{BtfMeta, Signature};
 pub use describe::describe;
 pub use dfmf::{

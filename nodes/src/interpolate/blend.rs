@@ -3,15 +3,16 @@
 //! (aligned) or at the same texel (naive). Sums run in f64 in input order;
 //! texels are independent, so the result does not depend on the thread count.
 
-use super::{check_map, InterpolateError, Reflectance};
+use super::{check_map, InterpolateError};
 use crate::analogy::CoordMap;
 use crate::Btf;
+use crate::BtfSource;
 use rayon::prelude::*;
 
 /// One contributing material of an aligned blend.
 #[derive(Clone, Copy)]
 pub struct Aligned<'a> {
-    pub material: &'a dyn Reflectance,
+    pub material: &'a dyn BtfSource,
     /// From the analogy of this material against the common feature map.
     pub map: &'a CoordMap,
     pub weight: f64,
@@ -21,7 +22,7 @@ pub struct Aligned<'a> {
 const CHUNK: usize = 256;
 
 /// All inputs share channels and angular samplings with input 0.
-pub(super) fn check_compatible(materials: &[&dyn Reflectance]) -> Result<(), InterpolateError> {
+pub(super) fn check_compatible(materials: &[&dyn BtfSource]) -> Result<(), InterpolateError> {
     let first = *materials.first().ok_or(InterpolateError::NoInputs)?;
     for (index, m) in materials.iter().enumerate().skip(1) {
         let mismatch = |what, want: String, got: String| Err(InterpolateError::Mismatch { index, what, want, got });
@@ -42,7 +43,7 @@ pub(super) fn check_compatible(materials: &[&dyn Reflectance]) -> Result<(), Int
 
 /// `sum_i w_i R_i(src_i(j))` for every output texel `j` of a `w x h` result.
 fn blend_rows(
-    inputs: &[(&dyn Reflectance, Option<&CoordMap>, f64)],
+    inputs: &[(&dyn BtfSource, Option<&CoordMap>, f64)],
     w: usize,
     h: usize,
     budget: u64,
@@ -53,16 +54,17 @@ fn blend_rows(
     let (n, m) = (w * h, out.angular());
     let row = c * m;
     let mut rows = vec![0f32; n * row];
-    rows.par_chunks_mut(CHUNK * row).enumerate().for_each(|(k, part)| {
+    rows.par_chunks_mut(CHUNK * row).enumerate().try_for_each(|(k, part)| {
         let (j0, len) = (k * CHUNK, part.len() / row);
         let mut acc = vec![0f64; len * row];
         let mut src = vec![0usize; len];
         for &(mat, map, wt) in inputs {
             src.iter_mut().enumerate().for_each(|(t, s)| *s = map.map_or(j0 + t, |mp| mp.source_index(j0 + t)));
-            mat.accumulate(&src, wt, &mut acc);
+            mat.accumulate(&src, wt, &mut acc)?;
         }
         part.iter_mut().zip(&acc).for_each(|(d, a)| *d = *a as f32);
-    });
+        Ok::<(), crate::BtfError>(())
+    })?;
     for ch in 0..c {
         let dst = out.channel_mut(ch);
         dst.par_chunks_mut(m).enumerate().for_each(|(j, d)| d.copy_from_slice(&rows[j * row + ch * m..][..m]));
@@ -78,7 +80,7 @@ fn blend_rows(
 /// channels or angular sampling. Weights are used as given (see
 /// [`super::resolve_weights`]). Refuses a non-finite result, naming where.
 pub fn blend_aligned(inputs: &[Aligned], budget: u64) -> Result<Btf, InterpolateError> {
-    let mats: Vec<&dyn Reflectance> = inputs.iter().map(|a| a.material).collect();
+    let mats: Vec<&dyn BtfSource> = inputs.iter().map(|a| a.material).collect();
     check_compatible(&mats)?;
     let (w, h) = (inputs[0].map.width(), inputs[0].map.height());
     for (index, a) in inputs.iter().enumerate() {
@@ -100,8 +102,8 @@ pub fn blend_aligned(inputs: &[Aligned], budget: u64) -> Result<Btf, Interpolate
 /// Naive interpolation: texel j of the result is the weighted sum of texel j
 /// of every input (the blurred meso-structure of the dissertation's Fig.
 /// 9.5, left). All inputs must have the same size, channels and samplings.
-pub fn blend_naive(inputs: &[(&dyn Reflectance, f64)], budget: u64) -> Result<Btf, InterpolateError> {
-    let mats: Vec<&dyn Reflectance> = inputs.iter().map(|a| a.0).collect();
+pub fn blend_naive(inputs: &[(&dyn BtfSource, f64)], budget: u64) -> Result<Btf, InterpolateError> {
+    let mats: Vec<&dyn BtfSource> = inputs.iter().map(|a| a.0).collect();
     check_compatible(&mats)?;
     let (w, h) = (mats[0].width(), mats[0].height());
     for (index, m) in mats.iter().enumerate() {

@@ -13,11 +13,12 @@
 //! database and the per-material baseline are counted the same way.
 
 use super::blend::check_compatible;
-use super::{InterpolateError, Reflectance};
+use super::InterpolateError;
 use crate::linalg::cluster::{fit_subspace, kmeans_once, members, Clustering};
 use crate::linalg::{mul, truncated_svd, RowMat, Solver};
 use crate::rng::Rng;
 use crate::values::{get_sampling, put_sampling};
+use crate::BtfSource;
 use crate::Sampling;
 use meso_engine::codec::{Reader, Writer};
 use meso_engine::{CodecError, Data, Value};
@@ -87,7 +88,7 @@ pub struct MaterialDb {
     coeffs: Vec<f32>,
 }
 
-/// One material of a database, as a [`Reflectance`] source.
+/// One material of a database, as a [`BtfSource`].
 #[derive(Clone, Copy)]
 pub struct DbMaterial<'a> {
     db: &'a MaterialDb,
@@ -117,10 +118,10 @@ impl StorageReport {
 }
 
 /// The texel rows of a material, row-major texels x dim.
-fn rows_of(m: &dyn Reflectance, dim: usize) -> RowMat {
+fn rows_of(m: &dyn BtfSource, dim: usize) -> RowMat {
     let n = m.width() * m.height();
     let mut a = RowMat::zeros(n, dim);
-    a.data.par_chunks_mut(dim).enumerate().for_each(|(j, r)| m.texel(j, r));
+    a.data.par_chunks_mut(dim).enumerate().for_each(|(j, r)| texel(m, j, r));
     a
 }
 
@@ -136,7 +137,7 @@ fn column_mean(a: &RowMat) -> Vec<f64> {
 impl MaterialDb {
     /// Builds the database from `materials` (same channels and samplings;
     /// sizes may differ). Refuses non-finite samples.
-    pub fn build(materials: &[&dyn Reflectance], p: &DbParams) -> Result<Self, InterpolateError> {
+    pub fn build(materials: &[&dyn BtfSource], p: &DbParams) -> Result<Self, InterpolateError> {
         p.validate()?;
         check_compatible(materials)?;
         let first = materials[0];
@@ -275,7 +276,7 @@ impl MaterialDb {
     /// Builds the shared database and, for comparison, one database per
     /// material with the same parameters; reports storage and RMSE of both.
     pub fn build_with_report(
-        materials: &[&dyn Reflectance],
+        materials: &[&dyn BtfSource],
         p: &DbParams,
     ) -> Result<(Self, StorageReport), InterpolateError> {
         let shared = Self::build(materials, p)?;
@@ -304,7 +305,7 @@ impl MaterialDb {
 }
 
 /// Sum of squared differences of two sources of one shape (f64, texel order).
-fn squared_error(a: &dyn Reflectance, b: &dyn Reflectance) -> f64 {
+fn squared_error(a: &dyn BtfSource, b: &dyn BtfSource) -> f64 {
     let n = a.width() * a.height();
     let dim = a.channels() * a.views().len() * a.lights().len();
     (0..n)
@@ -312,8 +313,8 @@ fn squared_error(a: &dyn Reflectance, b: &dyn Reflectance) -> f64 {
         .with_min_len(256)
         .map(|j| {
             let (mut x, mut y) = (vec![0f32; dim], vec![0f32; dim]);
-            a.texel(j, &mut x);
-            b.texel(j, &mut y);
+            texel(a, j, &mut x);
+            texel(b, j, &mut y);
             x.iter().zip(&y).map(|(p, q)| (*p as f64 - *q as f64).powi(2)).sum::<f64>()
         })
         .collect::<Vec<f64>>()
@@ -321,7 +322,16 @@ fn squared_error(a: &dyn Reflectance, b: &dyn Reflectance) -> f64 {
         .sum()
 }
 
-impl Reflectance for DbMaterial<'_> {
+/// Texel `j` of an in-memory source (database builds take dense or
+/// factorized materials, which cannot fail to read; a file-backed one that
+/// does fails the build's checks on the NaN it leaves).
+fn texel(m: &dyn BtfSource, j: usize, out: &mut [f32]) {
+    if m.read_texels(j, 1, out).is_err() {
+        out.fill(f32::NAN);
+    }
+}
+
+impl BtfSource for DbMaterial<'_> {
     fn width(&self) -> usize {
         self.db.sizes[self.index].0
     }
@@ -337,8 +347,37 @@ impl Reflectance for DbMaterial<'_> {
     fn lights(&self) -> &Sampling {
         &self.db.lights
     }
-    fn texel(&self, j: usize, out: &mut [f32]) {
-        self.db.decode(self.db.offsets[self.index] + j, out);
+    /// Decodes the whole texel: O(C V L rank).
+    fn decode(&self, v: usize, l: usize, x: usize, y: usize, out: &mut [f32]) {
+        let (c, m) = (self.db.channels, self.db.views.len() * self.db.lights.len());
+        let mut row = vec![0f32; c * m];
+        self.db.decode(self.db.offsets[self.index] + y * self.width() + x, &mut row);
+        let r = v * self.db.lights.len() + l;
+        for (ch, o) in out.iter_mut().enumerate().take(c) {
+            *o = row[ch * m + r];
+        }
+    }
+    /// Decodes every texel: O(W H C V L rank) for one image.
+    fn decode_image(&self, v: usize, l: usize, out: &mut [f32]) {
+        let (c, m) = (self.db.channels, self.db.views.len() * self.db.lights.len());
+        let r = v * self.db.lights.len() + l;
+        let mut row = vec![0f32; c * m];
+        for j in 0..self.width() * self.height() {
+            self.db.decode(self.db.offsets[self.index] + j, &mut row);
+            for ch in 0..c {
+                out[j * c + ch] = row[ch * m + r];
+            }
+        }
+    }
+    fn storage(&self) -> crate::btf::Storage {
+        crate::btf::Storage::Factorized
+    }
+    fn read_texels(&self, start: usize, count: usize, out: &mut [f32]) -> Result<(), crate::BtfError> {
+        let row = self.db.channels * self.db.views.len() * self.db.lights.len();
+        for t in 0..count {
+            self.db.decode(self.db.offsets[self.index] + start + t, &mut out[t * row..][..row]);
+        }
+        Ok(())
     }
 }
 

@@ -267,7 +267,7 @@ fn aligned_blend_of_synthetic_leathers_approaches_the_rendered_mix_and_stays_sha
     let aligned: Vec<Aligned> =
         (0..3).map(|i| Aligned { material: &s.btfs[i], map: &s.maps[i], weight: weights[i] }).collect();
     let result = blend_aligned(&aligned, BUDGET).unwrap();
-    let naive_in: Vec<(&dyn Reflectance, f64)> = (0..3).map(|i| (&s.btfs[i] as &dyn Reflectance, weights[i])).collect();
+    let naive_in: Vec<(&dyn BtfSource, f64)> = (0..3).map(|i| (&s.btfs[i] as &dyn BtfSource, weights[i])).collect();
     let naive = blend_naive(&naive_in, BUDGET).unwrap();
     let (e_aligned, e_naive) = (btf_rmse(&result, &truth), btf_rmse(&naive, &truth));
     let g = |b: &Btf| gradient_energy(&preview(b));
@@ -313,8 +313,7 @@ fn interpolation_analogy_sweep() {
         let common = crack_with(20, 15, width, fine, fw_);
         let weights = [0.5, 0.3, 0.2];
         let truth = leather(&common, Brdf::Mix(weights.iter().copied().zip(brdfs()).collect()));
-        let naive_in: Vec<(&dyn Reflectance, f64)> =
-            (0..3).map(|i| (&btfs[i] as &dyn Reflectance, weights[i])).collect();
+        let naive_in: Vec<(&dyn BtfSource, f64)> = (0..3).map(|i| (&btfs[i] as &dyn BtfSource, weights[i])).collect();
         let e_naive = btf_rmse(&blend_naive(&naive_in, BUDGET).unwrap(), &truth);
         let g_truth = gradient_energy(&preview(&truth));
         let p = analogy_params();
@@ -373,7 +372,7 @@ fn two_class_materials() -> Vec<Btf> {
 #[test]
 fn a_database_shares_cluster_bases_across_materials_and_reconstructs_exact_classes() {
     let mats = two_class_materials();
-    let refs: Vec<&dyn Reflectance> = mats.iter().map(|b| b as &dyn Reflectance).collect();
+    let refs: Vec<&dyn BtfSource> = mats.iter().map(|b| b as &dyn BtfSource).collect();
     let p = DbParams { eigen: 10, clusters: 2, rank: 1, iterations: 10, seed: 3 };
     let (db, rep) = MaterialDb::build_with_report(&refs, &p).unwrap();
     let (dim, texels) = (2 * 49, 30 + 16 + 15);
@@ -403,7 +402,7 @@ fn a_database_shares_cluster_bases_across_materials_and_reconstructs_exact_class
 #[test]
 fn one_cluster_of_rank_r_has_the_eckart_young_error() {
     let mats: Vec<Btf> = [(5, 4), (3, 6)].iter().map(|&(w, h)| ramp(w, h, Sampling::rings(1, 40.0), 1.0)).collect();
-    let refs: Vec<&dyn Reflectance> = mats.iter().map(|b| b as &dyn Reflectance).collect();
+    let refs: Vec<&dyn BtfSource> = mats.iter().map(|b| b as &dyn BtfSource).collect();
     let p = DbParams { eigen: 40, clusters: 1, rank: 3, iterations: 5, seed: 0 };
     let (_, rep) = MaterialDb::build_with_report(&refs, &p).unwrap();
     // All rows of both materials, mean-centred: the error is the discarded singular values.
@@ -412,7 +411,7 @@ fn one_cluster_of_rank_r_has_the_eckart_young_error() {
     for b in &mats {
         let mut r = vec![0f32; dim];
         for j in 0..b.texels() {
-            Reflectance::texel(b, j, &mut r);
+            BtfSource::read_texels(b, j, 1, &mut r).unwrap();
             rows.extend_from_slice(&r);
         }
     }
@@ -497,8 +496,8 @@ fn the_factorized_fast_path_decodes_like_texel_by_texel() {
             factorize_btf(&b, &crate::decorrelate::ColourTransform::identity(3), &fp).unwrap()
         };
         let (mut fast, mut slow) = (vec![0.5f64; src.len() * row], vec![0.5f64; src.len() * row]);
-        f.accumulate(&src, 0.7, &mut fast);
-        accumulate_by_texel(&f, &src, 0.7, &mut slow);
+        f.accumulate(&src, 0.7, &mut fast).unwrap();
+        crate::btf::accumulate_by_texel(&f, &src, 0.7, &mut slow).unwrap();
         let peak = slow.iter().fold(0f64, |a, b| a.max(b.abs()));
         let worst = fast.iter().zip(&slow).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         assert!(worst <= 1e-5 * peak, "pca {pca}: {worst} vs peak {peak}");
