@@ -50,6 +50,21 @@ impl<'a> Writer<'a> {
     }
 }
 
+/// Streams a length-prefixed f32 slice (the bytes of [`Writer::f32s`]) in
+/// bounded chunks, for [`crate::Data::encode_to`] of large values.
+pub fn write_f32s(w: &mut dyn std::io::Write, v: &[f32]) -> std::io::Result<()> {
+    w.write_all(&(v.len() as u64).to_le_bytes())?;
+    let mut buf = Vec::with_capacity(16 * 1024 * 4);
+    for chunk in v.chunks(16 * 1024) {
+        buf.clear();
+        for x in chunk {
+            buf.extend_from_slice(&x.to_le_bytes());
+        }
+        w.write_all(&buf)?;
+    }
+    Ok(())
+}
+
 pub struct Reader<'a> {
     bytes: &'a [u8],
     pos: usize,
@@ -112,6 +127,14 @@ impl<'a> Reader<'a> {
         let n = self.len(4)?;
         let b = self.take(n * 4)?;
         Ok(b.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap())).collect())
+    }
+    /// The next `n` bytes as they are.
+    pub fn bytes_fixed(&mut self, n: usize) -> Result<&'a [u8], CodecError> {
+        self.take(n)
+    }
+    /// Bytes consumed so far.
+    pub fn position(&self) -> usize {
+        self.pos
     }
     /// Errors unless every byte was consumed.
     pub fn finish(&self) -> Result<(), CodecError> {

@@ -5,6 +5,7 @@
 use std::any::Any;
 use std::collections::BTreeMap;
 use std::fmt::Debug;
+use std::io::{self, Write};
 use std::sync::Arc;
 
 /// A node output. Implemented by every domain value type.
@@ -15,6 +16,32 @@ pub trait Data: Any + Send + Sync + Debug {
     /// the same type name. Must be deterministic: same value, same bytes.
     fn encode(&self, out: &mut Vec<u8>);
     fn as_any(&self) -> &dyn Any;
+
+    /// Streams the same bytes as [`Data::encode`] into `w`. The engine hashes
+    /// and stores values through this, so a large value that overrides it
+    /// (writing in bounded chunks) is never copied whole. The default encodes
+    /// into a buffer first.
+    fn encode_to(&self, w: &mut dyn Write) -> io::Result<()> {
+        let mut buf = Vec::new();
+        self.encode(&mut buf);
+        w.write_all(&buf)
+    }
+
+    /// The bytes of the content hash dependents see, when they are not the
+    /// encoding: a value that carries noise (measured times) writes only the
+    /// part that identifies it and returns `Some`, so a re-run that
+    /// reproduces it exactly leaves its dependents' keys unchanged. `None`
+    /// (the default): the content hash covers the encoding.
+    fn identity_to(&self, _w: &mut dyn Write) -> Option<io::Result<()>> {
+        None
+    }
+
+    /// Bytes the value holds in memory, for the bounded in-memory cache and
+    /// the scheduler. The default (0) marks a small value; large value types
+    /// must override it. A file-backed value counts what it keeps resident.
+    fn resident_bytes(&self) -> u64 {
+        0
+    }
 }
 
 /// A shared, immutable node output.
@@ -22,6 +49,32 @@ pub type Value = Arc<dyn Data>;
 
 /// Turns cache bytes back into a value; an error means a corrupt or stale entry.
 pub type Decoder = fn(&[u8]) -> Result<Value, CodecError>;
+
+/// An object of the disk cache opened for positioned reads: the payload is
+/// the `len` bytes at `offset` of `file`, already checked against its
+/// content hash. A [`FileDecoder`] keeps the file and reads on demand.
+#[derive(Debug)]
+pub struct ObjectFile {
+    pub file: std::fs::File,
+    pub offset: u64,
+    pub len: u64,
+    pub path: std::path::PathBuf,
+}
+
+impl ObjectFile {
+    /// Reads exactly `buf.len()` payload bytes starting at payload offset `at`.
+    pub fn read_at(&self, at: u64, buf: &mut [u8]) -> io::Result<()> {
+        use std::os::unix::fs::FileExt;
+        if at.checked_add(buf.len() as u64).is_none_or(|end| end > self.len) {
+            return Err(io::Error::new(io::ErrorKind::UnexpectedEof, "read past the end of the cached payload"));
+        }
+        self.file.read_exact_at(buf, self.offset + at)
+    }
+}
+
+/// Opens a cached value file-backed instead of decoding it into memory
+/// (registered with [`crate::Registry::register_file_decoder`]).
+pub type FileDecoder = fn(ObjectFile) -> Result<Value, CodecError>;
 
 /// A cache entry that could not be decoded.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -82,6 +135,22 @@ impl Data for Metrics {
     }
     fn as_any(&self) -> &dyn Any {
         self
+    }
+    /// Only the exact figures identify the metrics; timings stay in the
+    /// value (reports show them) but out of the hash dependents are keyed on.
+    fn identity_to(&self, w: &mut dyn Write) -> Option<io::Result<()>> {
+        let exact: Vec<(&str, f64)> = self.exact().collect();
+        let mut buf = Vec::new();
+        let mut cw = crate::codec::Writer::new(&mut buf);
+        cw.u64(exact.len() as u64);
+        for (k, v) in exact {
+            cw.str(k);
+            cw.f64(v);
+        }
+        Some(w.write_all(&buf))
+    }
+    fn resident_bytes(&self) -> u64 {
+        self.0.keys().map(|k| k.len() as u64 + 48).sum()
     }
 }
 

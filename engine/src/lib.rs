@@ -22,8 +22,8 @@ pub mod sweep;
 pub mod watch;
 
 pub use cache::{CacheError, DiskCache, GcReport};
-pub use data::{CodecError, Data, Decoder, Metrics, Value};
-pub use node::{Ctx, FileInput, NoProgress, Node, NodeError, ParamError, Port, Progress};
+pub use data::{CodecError, Data, Decoder, FileDecoder, Metrics, ObjectFile, Value};
+pub use node::{Ctx, FileInput, InputSizes, NoProgress, Node, NodeError, ParamError, Port, Progress};
 pub use recipe::{Graph, RecipeError, RecipeErrors};
 pub use registry::{KindInfo, Registry};
 pub use run::{Engine, NodeReport, PlanState, RunError, RunOptions, RunReport, Status};

@@ -139,6 +139,39 @@ pub trait Node: Send + Sync + 'static {
 
     /// Does the work: read inputs from `ctx`, set every output.
     fn run(params: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError>;
+
+    /// Input ports that accept a file-backed value (one whose type has a
+    /// [`crate::Registry::register_file_decoder`] decoder, reading its cache
+    /// object on demand), because the node reads them through a trait
+    /// rather than downcasting to the in-memory type. Others always get the
+    /// value decoded into memory.
+    const FILE_BACKED_INPUTS: &'static [&'static str] = &[];
+
+    /// Peak bytes the node allocates while running (outputs and scratch,
+    /// beyond its inputs), stated from its parameters and the sizes of its
+    /// inputs before it runs. The scheduler runs nodes in parallel only
+    /// while their estimates fit the memory budget. The default, 0, says
+    /// "small"; large nodes should override it.
+    fn memory_estimate(_params: &Self::Params, _inputs: &InputSizes) -> u64 {
+        0
+    }
+}
+
+/// Sizes of a node's input values in bytes, per input port in binding
+/// order, for [`Node::memory_estimate`]: what a value holds in memory when
+/// loaded, else the length of its cached encoding.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct InputSizes(pub BTreeMap<String, Vec<u64>>);
+
+impl InputSizes {
+    /// The sizes bound to `port` (empty if unconnected).
+    pub fn port(&self, port: &str) -> &[u64] {
+        self.0.get(port).map(Vec::as_slice).unwrap_or(&[])
+    }
+    /// Sum over every input.
+    pub fn total(&self) -> u64 {
+        self.0.values().flatten().fold(0u64, |a, &b| a.saturating_add(b))
+    }
 }
 
 /// Receives progress from long nodes; the CLI draws bars from it.

@@ -4,8 +4,8 @@
 //! parsed parameter set can be hashed, checked, asked for its files and run.
 
 use crate::canon::{self, CanonError};
-use crate::data::{Decoder, Metrics};
-use crate::node::{Ctx, FileInput, Node, NodeError, ParamError, Port};
+use crate::data::{Decoder, FileDecoder, Metrics};
+use crate::node::{Ctx, FileInput, InputSizes, Node, NodeError, ParamError, Port};
 use crate::spanned::{self, SpanError, Sv};
 use serde::de::{self, Visitor};
 use std::collections::BTreeMap;
@@ -31,6 +31,7 @@ pub struct KindInfo {
 pub struct Registry {
     kinds: BTreeMap<&'static str, Arc<dyn ErasedKind>>,
     decoders: BTreeMap<String, Decoder>,
+    file_decoders: BTreeMap<String, FileDecoder>,
 }
 
 impl std::fmt::Debug for Registry {
@@ -79,6 +80,20 @@ impl Registry {
         self.decoders.get(type_name).copied()
     }
 
+    /// Registers a decoder that opens a cached value of `type_name`
+    /// file-backed (positioned reads from its cache object) instead of
+    /// decoding it into memory. The engine uses it for inputs a running
+    /// node declares in [`Node::FILE_BACKED_INPUTS`]; other readers get the
+    /// in-memory decoder, which must be registered too.
+    pub fn register_file_decoder(&mut self, type_name: &str, decoder: FileDecoder) -> &mut Self {
+        self.file_decoders.insert(type_name.to_string(), decoder);
+        self
+    }
+
+    pub fn file_decoder(&self, type_name: &str) -> Option<FileDecoder> {
+        self.file_decoders.get(type_name).copied()
+    }
+
     /// Every registered kind, sorted by name.
     pub fn kinds(&self) -> impl Iterator<Item = &KindInfo> {
         self.kinds.values().map(|k| k.info())
@@ -110,6 +125,8 @@ pub(crate) trait ErasedParams: Send + Sync + Debug {
     fn files(&self) -> Vec<FileInput>;
     fn unused_inputs(&self, port: &str, bound: usize) -> Result<Vec<usize>, String>;
     fn run(&self, ctx: &mut Ctx) -> Result<(), NodeError>;
+    fn memory_estimate(&self, inputs: &InputSizes) -> u64;
+    fn file_backed(&self, port: &str) -> bool;
 }
 
 struct Kind<N> {
@@ -150,6 +167,12 @@ impl<N: Node> ErasedParams for Params<N> {
     }
     fn run(&self, ctx: &mut Ctx) -> Result<(), NodeError> {
         N::run(&self.0, ctx)
+    }
+    fn memory_estimate(&self, inputs: &InputSizes) -> u64 {
+        N::memory_estimate(&self.0, inputs)
+    }
+    fn file_backed(&self, port: &str) -> bool {
+        N::FILE_BACKED_INPUTS.contains(&port)
     }
 }
 

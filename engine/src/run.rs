@@ -10,15 +10,16 @@
 //! a node that re-runs and produces the same bytes leaves its dependents'
 //! keys unchanged, so they are served from cache. See docs/engine.md.
 
-use crate::cache::{value_hash, CacheError, DiskCache, Hash, Lookup, Produced, RunLock};
+use crate::cache::{content_hash, CacheError, DiskCache, Hash, LoadError, Lookup, Output, Produced, RunLock};
 use crate::data::{Metrics, Value};
-use crate::node::{Ctx, NoProgress, Progress};
+use crate::fsutil::{hash_file, FileMemo, FileStamp};
+use crate::node::{Ctx, InputSizes, NoProgress, Progress};
 use crate::recipe::{self, Graph, RecipeErrors};
 use crate::registry::Registry;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::Instant;
 
 /// How to run.
@@ -144,8 +145,51 @@ pub enum PlanState {
 /// One engine serves many runs (watch mode keeps it across rebuilds).
 pub struct Engine {
     registry: Arc<Registry>,
-    memory: Mutex<HashMap<Hash, Arc<Produced>>>,
+    memory: Mutex<MemCache>,
     disk: Option<DiskCache>,
+    files: FileMemo,
+}
+
+/// The in-memory cache: what each key produced, with a use counter for
+/// least-recently-used unloading.
+#[derive(Default)]
+struct MemCache {
+    map: HashMap<Hash, (Arc<Produced>, u64)>,
+    tick: u64,
+}
+
+impl MemCache {
+    fn get(&mut self, key: &Hash) -> Option<Arc<Produced>> {
+        self.tick += 1;
+        let t = self.tick;
+        self.map.get_mut(key).map(|(p, used)| {
+            *used = t;
+            p.clone()
+        })
+    }
+    fn insert(&mut self, key: Hash, p: Arc<Produced>) {
+        self.tick += 1;
+        self.map.insert(key, (p, self.tick));
+    }
+    /// Unloads the least recently used values that can be read back from
+    /// the disk cache until the loaded ones fit in `limit` bytes.
+    fn trim(&mut self, limit: u64) {
+        let mut total: u64 = self.map.values().map(|(p, _)| p.resident_bytes()).sum();
+        if total <= limit {
+            return;
+        }
+        let mut order: Vec<(u64, Hash)> = self.map.iter().map(|(k, (_, t))| (*t, *k)).collect();
+        order.sort_by_key(|(t, _)| *t);
+        for (_, k) in order {
+            if total <= limit {
+                break;
+            }
+            let (p, _) = &self.map[&k];
+            for o in p.outputs.iter().filter(|o| o.stored) {
+                total = total.saturating_sub(o.unload());
+            }
+        }
+    }
 }
 
 struct Slot {
@@ -158,7 +202,12 @@ struct Slot {
 
 impl Engine {
     pub fn new(registry: Registry) -> Self {
-        Self { registry: Arc::new(registry), memory: Mutex::new(HashMap::new()), disk: None }
+        Self {
+            registry: Arc::new(registry),
+            memory: Mutex::new(MemCache::default()),
+            disk: None,
+            files: FileMemo::default(),
+        }
     }
 
     /// Adds a disk cache in `dir` with a size limit in bytes.
@@ -186,7 +235,12 @@ impl Engine {
     /// Drops in-memory entries whose keys are not in `keep` (watch mode keeps
     /// only what the last run used).
     pub fn retain_memory(&self, keep: &BTreeSet<String>) {
-        self.memory.lock().unwrap().retain(|k, _| keep.contains(k.to_hex().as_str()));
+        self.memory.lock().unwrap().map.retain(|k, _| keep.contains(k.to_hex().as_str()));
+    }
+
+    /// Bytes the in-memory cache holds in loaded values.
+    pub fn resident_bytes(&self) -> u64 {
+        self.memory.lock().unwrap().map.values().map(|(p, _)| p.resident_bytes()).sum()
     }
 
     /// The nodes needed for `targets` (or the recipe's outputs), flagged.
@@ -209,6 +263,46 @@ impl Engine {
         Ok(need)
     }
 
+    /// The blake3 hash of an input file, from the (size, mtime, inode) memo
+    /// when the file is unchanged since it was last hashed, else streamed.
+    fn file_hash(&self, path: &Path) -> std::io::Result<Hash> {
+        let stamp = FileStamp::of(path)?;
+        if let Some(h) = self.files.get(path, &stamp) {
+            return Ok(h);
+        }
+        if let Some(h) = self.disk.as_ref().and_then(|d| d.file_memo(path, &stamp)) {
+            self.files.put(path, stamp, h);
+            return Ok(h);
+        }
+        let h = hash_file(path)?;
+        // Only trust the stamp if the file did not change while we read it.
+        if FileStamp::of(path).is_ok_and(|s| s == stamp) {
+            self.files.put(path, stamp, h);
+            if let Some(d) = &self.disk {
+                d.put_file_memo(path, &stamp, &h);
+            }
+        }
+        Ok(h)
+    }
+
+    /// Whether every file a cached run wrote is still there with the same content.
+    fn files_intact(&self, out_dir: &Path, files: &[(PathBuf, Hash)]) -> bool {
+        files.iter().all(|(f, h)| self.file_hash(&out_dir.join(f)).is_ok_and(|got| got == *h))
+    }
+
+    /// Node `n`'s key from its inputs' content hashes (per binding, in port
+    /// order); hashes its declared input files.
+    fn key_of(&self, graph: &Graph, n: usize, inputs: &[Vec<Hash>]) -> Result<Hash, String> {
+        let files = graph.nodes[n]
+            .files
+            .iter()
+            .map(|(fi, path)| {
+                self.file_hash(path).map_err(|e| format!("cannot read input file {} ({}): {e}", path.display(), fi.field))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(node_key(graph, n, inputs, &files))
+    }
+
     /// Which nodes a run would serve from cache, without running anything
     /// or decoding entries. A node whose inputs are stale is stale.
     pub fn plan(&self, graph: &Graph, targets: &[String]) -> Result<Vec<PlanState>, RunError> {
@@ -229,9 +323,10 @@ impl Engine {
                 })
                 .collect();
             let Some(inputs) = inputs else { continue };
-            let Ok(key) = node_key(graph, n, &inputs) else { continue };
-            if let Some(p) = self.memory.lock().unwrap().get(&key) {
-                hashes[n] = Some(p.outputs.iter().map(|(port, _, h)| (port.clone(), *h)).collect());
+            let Ok(key) = self.key_of(graph, n, &inputs) else { continue };
+            let in_memory = self.memory.lock().unwrap().get(&key);
+            if let Some(p) = in_memory {
+                hashes[n] = Some(p.outputs.iter().map(|o| (o.port.clone(), o.hash)).collect());
                 state[n] = PlanState::Cached;
             } else if let Some(outs) = self.disk.as_ref().and_then(|d| d.peek(&key)) {
                 hashes[n] = Some(outs.into_iter().collect());
@@ -249,6 +344,7 @@ impl Engine {
         let start = Instant::now();
         let notes = Mutex::new(Vec::new());
         let slots: Vec<Mutex<Option<Slot>>> = (0..graph.nodes.len()).map(|_| Mutex::new(None)).collect();
+        let reruns: Vec<Mutex<()>> = (0..graph.nodes.len()).map(|_| Mutex::new(())).collect();
         let mut dependents = vec![Vec::new(); graph.nodes.len()];
         let pending: Vec<AtomicUsize> = (0..graph.nodes.len())
             .map(|n| {
@@ -266,9 +362,11 @@ impl Engine {
             graph,
             opts,
             slots: &slots,
+            reruns: &reruns,
             dependents: &dependents,
             pending: &pending,
             notes: &notes,
+            budget: Budget::new(opts.memory_budget),
         };
         let go = || {
             rayon::scope(|s| {
@@ -288,6 +386,17 @@ impl Engine {
                 .install(go),
             None => go(),
         }
+        // Metrics are small: load them for the report while the lock is held.
+        // A corrupt one found now re-runs its node, as for any reader.
+        let metrics: Vec<Option<BTreeMap<String, f64>>> = (0..graph.nodes.len())
+            .map(|n| {
+                let p = shared.produced(n)?;
+                let port = p.outputs.iter().find(|o| o.ty == "Metrics")?.port.clone();
+                let v = shared.input_value(n, &port, false).ok()?.0;
+                v.as_any().downcast_ref::<Metrics>().map(|m| m.0.clone())
+            })
+            .collect();
+        drop(shared);
         drop(lock);
         let mut notes = notes.into_inner().unwrap();
         if let Some(d) = &self.disk {
@@ -308,15 +417,13 @@ impl Engine {
             .nodes
             .iter()
             .zip(slots)
-            .map(|(gn, slot)| {
+            .zip(metrics)
+            .map(|((gn, slot), metrics)| {
                 let slot = slot.into_inner().unwrap();
                 let (status, seconds, key, produced, error) = match slot {
                     Some(s) => (s.status, s.seconds, s.key, s.produced, s.error),
                     None => (Status::LeftOut, 0.0, None, None, None),
                 };
-                let metrics = produced.as_ref().and_then(|p| {
-                    p.outputs.iter().find_map(|(_, v, _)| v.as_any().downcast_ref::<Metrics>().map(|m| m.0.clone()))
-                });
                 let files = produced
                     .as_ref()
                     .map(|p| p.files.iter().map(|(f, _)| opts.out_dir.join(f)).collect())
@@ -337,15 +444,62 @@ impl Engine {
     }
 }
 
+/// Bytes of the memory budget reserved by running nodes. A node waits
+/// until its estimate fits beside the others; one larger than the whole
+/// budget runs alone.
+struct Budget {
+    total: u64,
+    used: Mutex<u64>,
+    freed: Condvar,
+}
+
+impl Budget {
+    fn new(total: u64) -> Self {
+        Self { total, used: Mutex::new(0), freed: Condvar::new() }
+    }
+    fn acquire(&self, bytes: u64) -> u64 {
+        let bytes = bytes.min(self.total);
+        if bytes == 0 {
+            return 0;
+        }
+        let mut used = self.used.lock().unwrap();
+        while *used > 0 && *used + bytes > self.total {
+            used = self.freed.wait(used).unwrap();
+        }
+        *used += bytes;
+        bytes
+    }
+    fn release(&self, bytes: u64) {
+        if bytes > 0 {
+            *self.used.lock().unwrap() -= bytes;
+            self.freed.notify_all();
+        }
+    }
+}
+
+/// Why an input value could not be had.
+enum InputError {
+    /// The producer failed (or was skipped): the node is skipped.
+    Skipped(String),
+    /// The value exists but cannot be loaded here: the node fails.
+    Failed(String),
+}
+
 struct Shared<'a> {
     engine: &'a Engine,
     graph: &'a Graph,
     opts: &'a RunOptions,
     slots: &'a [Mutex<Option<Slot>>],
+    /// Held while a node is re-run to replace a cached value found corrupt.
+    reruns: &'a [Mutex<()>],
     dependents: &'a [Vec<usize>],
     pending: &'a [AtomicUsize],
     notes: &'a Mutex<Vec<String>>,
+    budget: Budget,
 }
+
+/// How a node's execution failed: status, key if known, message.
+type Failure = (Status, Option<Hash>, String);
 
 impl<'a> Shared<'a> {
     fn process<'s>(&'s self, scope: &rayon::Scope<'s>, n: usize) {
@@ -353,6 +507,7 @@ impl<'a> Shared<'a> {
         let slot = self.resolve(n);
         let slot = Slot { seconds: t0.elapsed().as_secs_f64(), ..slot };
         *self.slots[n].lock().unwrap() = Some(slot);
+        self.engine.memory.lock().unwrap().trim(self.opts.memory_budget / 2);
         for &d in &self.dependents[n] {
             if self.pending[d].fetch_sub(1, Ordering::SeqCst) == 1 {
                 scope.spawn(move |s| self.process(s, d));
@@ -360,41 +515,41 @@ impl<'a> Shared<'a> {
         }
     }
 
+    fn note(&self, s: String) {
+        self.notes.lock().unwrap().push(s);
+    }
+
+    fn produced(&self, n: usize) -> Option<Arc<Produced>> {
+        self.slots[n].lock().unwrap().as_ref().and_then(|s| s.produced.clone())
+    }
+
     fn resolve(&self, n: usize) -> Slot {
         let gn = &self.graph.nodes[n];
         let fail = |status, key, error: String| Slot { status, seconds: 0.0, key, produced: None, error: Some(error) };
-        // Input values and their content hashes, in port order.
-        let mut values: BTreeMap<String, Vec<Value>> = BTreeMap::new();
-        let mut names: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        // Content hashes of the inputs, in port order, without loading them.
         let mut hashes = Vec::new();
         for b in &gn.inputs {
             let mut hs = Vec::new();
             for s in &b.sources {
-                let slot = self.slots[s.node].lock().unwrap();
-                let Some(p) = slot.as_ref().and_then(|sl| sl.produced.clone()) else {
+                let Some(p) = self.produced(s.node) else {
                     return fail(Status::Skipped, None, format!("input `{}` failed", self.graph.nodes[s.node].name));
                 };
-                let (_, v, h) = p.outputs.iter().find(|(port, ..)| port == s.port).expect("validated output port");
-                values.entry(b.port.to_string()).or_default().push(v.clone());
-                if b.named {
-                    names.entry(b.port.to_string()).or_default().push(self.graph.nodes[s.node].name.clone());
-                }
-                hs.push(*h);
+                hs.push(p.output(s.port).expect("validated output port").hash);
             }
             hashes.push(hs);
         }
-        let key = match node_key(self.graph, n, &hashes) {
+        let key = match self.engine.key_of(self.graph, n, &hashes) {
             Ok(k) => k,
             Err(e) => return fail(Status::Failed, None, e),
         };
         let out_dir = &self.opts.out_dir;
-        let cached = self.engine.memory.lock().unwrap().get(&key).cloned();
-        if let Some(p) = cached.filter(|p| files_intact(out_dir, &p.files)) {
+        let cached = self.engine.memory.lock().unwrap().get(&key);
+        if let Some(p) = cached.filter(|p| self.engine.files_intact(out_dir, &p.files)) {
             return Slot { status: Status::Cached, seconds: 0.0, key: Some(key), produced: Some(p), error: None };
         }
         if let Some(disk) = &self.engine.disk {
-            match disk.lookup(&key, &self.engine.registry) {
-                Lookup::Hit(p) if files_intact(out_dir, &p.files) => {
+            match disk.lookup(&key) {
+                Lookup::Hit(p) if self.engine.files_intact(out_dir, &p.files) => {
                     let p = Arc::new(p);
                     self.engine.memory.lock().unwrap().insert(key, p.clone());
                     return Slot {
@@ -405,14 +560,59 @@ impl<'a> Shared<'a> {
                         error: None,
                     };
                 }
-                Lookup::Corrupt(reason) => self
-                    .notes
-                    .lock()
-                    .unwrap()
-                    .push(format!("node `{}`: discarded a corrupt cache entry ({reason})", gn.name)),
+                Lookup::Corrupt(reason) => {
+                    self.note(format!("node `{}`: discarded a corrupt cache entry ({reason})", gn.name))
+                }
                 _ => {}
             }
         }
+        // It runs: reserve its memory estimate and the inputs it will load.
+        let mut sizes = InputSizes::default();
+        let mut to_load = 0u64;
+        for b in &gn.inputs {
+            for s in &b.sources {
+                if let Some((size, load)) = self.produced(s.node).and_then(|p| p.output(s.port).map(Output::size)) {
+                    sizes.0.entry(b.port.to_string()).or_default().push(size);
+                    to_load = to_load.saturating_add(load);
+                }
+            }
+        }
+        let reserved = self.budget.acquire(gn.params.memory_estimate(&sizes).saturating_add(to_load));
+        let result = self.execute(n, key);
+        self.budget.release(reserved);
+        match result {
+            Ok((p, key)) => Slot { status: Status::Ran, seconds: 0.0, key: Some(key), produced: Some(p), error: None },
+            Err((status, key, e)) => fail(status, key, e),
+        }
+    }
+
+    /// Loads node `n`'s inputs, runs it and stores what it produced. The
+    /// key may differ from `key` if an input had to be recomputed and came
+    /// out different (a non-deterministic node).
+    fn execute(&self, n: usize, key: Hash) -> Result<(Arc<Produced>, Hash), Failure> {
+        let gn = &self.graph.nodes[n];
+        let mut values: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+        let mut names: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        let mut hashes = Vec::new();
+        for b in &gn.inputs {
+            let mut hs = Vec::new();
+            for s in &b.sources {
+                let (v, h) = match self.input_value(s.node, s.port, gn.params.file_backed(b.port)) {
+                    Ok(x) => x,
+                    Err(InputError::Skipped(e)) => return Err((Status::Skipped, None, e)),
+                    Err(InputError::Failed(e)) => return Err((Status::Failed, Some(key), e)),
+                };
+                values.entry(b.port.to_string()).or_default().push(v);
+                if b.named {
+                    names.entry(b.port.to_string()).or_default().push(self.graph.nodes[s.node].name.clone());
+                }
+                hs.push(h);
+            }
+            hashes.push(hs);
+        }
+        let key = self.engine.key_of(self.graph, n, &hashes).map_err(|e| (Status::Failed, None, e))?;
+        let fail = |e: String| Err((Status::Failed, Some(key), e));
+        let out_dir = &self.opts.out_dir;
         let mut ctx = Ctx {
             node: gn.name.clone(),
             inputs: values,
@@ -427,63 +627,161 @@ impl<'a> Shared<'a> {
         let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| gn.params.run(&mut ctx)));
         match ran {
             Ok(Ok(())) => {}
-            Ok(Err(e)) => return fail(Status::Failed, Some(key), e.message),
+            Ok(Err(e)) => return fail(e.message),
             Err(panic) => {
                 let msg = panic
                     .downcast_ref::<String>()
                     .cloned()
                     .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                     .unwrap_or_else(|| "panicked".into());
-                return fail(Status::Failed, Some(key), format!("panicked: {msg}"));
+                return fail(format!("panicked: {msg}"));
             }
         }
-        let mut outputs = Vec::new();
+        drop(std::mem::take(&mut ctx.inputs));
+        let mut values = Vec::new();
         for port in gn.outputs {
             let Some(v) = ctx.outputs.remove(port.name) else {
-                return fail(Status::Failed, Some(key), format!("did not set its output `{}`", port.name));
+                return fail(format!("did not set its output `{}`", port.name));
             };
             let ty = port.types.first().copied().unwrap_or("?");
             if v.type_name() != ty {
-                return fail(
-                    Status::Failed,
-                    Some(key),
-                    format!("set output `{}` to a {}, but it is declared {ty}", port.name, v.type_name()),
-                );
+                return fail(format!("set output `{}` to a {}, but it is declared {ty}", port.name, v.type_name()));
             }
-            let mut payload = Vec::new();
-            v.encode(&mut payload);
-            let h = value_hash(v.type_name(), &payload);
-            outputs.push((port.name.to_string(), v, h));
+            values.push((port.name, v));
         }
         let mut files = Vec::new();
         for path in &ctx.written {
-            match std::fs::read(path) {
-                Ok(bytes) => {
+            match hash_file(path) {
+                Ok(h) => {
                     let rel = path.strip_prefix(out_dir).map(Path::to_path_buf).unwrap_or_else(|_| path.clone());
-                    files.push((rel, blake3::hash(&bytes)));
+                    files.push((rel, h));
                 }
-                Err(e) => return fail(Status::Failed, Some(key), format!("cannot read back {}: {e}", path.display())),
+                Err(e) => return fail(format!("cannot read back {}: {e}", path.display())),
             }
         }
-        let p = Arc::new(Produced { outputs, files });
-        if let Some(disk) = &self.engine.disk {
-            if let Err(e) = disk.store(&key, &p, &self.engine.registry) {
-                self.notes.lock().unwrap().push(format!("node `{}`: result not cached: {e}", gn.name));
-            }
-        }
+        let p = match self.store(gn, &key, values, files) {
+            Ok(p) => Arc::new(p),
+            Err(e) => return fail(e),
+        };
         self.engine.memory.lock().unwrap().insert(key, p.clone());
-        Slot { status: Status::Ran, seconds: 0.0, key: Some(key), produced: Some(p), error: None }
+        Ok((p, key))
+    }
+
+    /// Hashes the outputs and, when every output type can be decoded again,
+    /// stores them and the node entry in the disk cache, in one streaming
+    /// pass per value.
+    fn store(
+        &self,
+        gn: &crate::recipe::GraphNode,
+        key: &Hash,
+        values: Vec<(&str, Value)>,
+        files: Vec<(PathBuf, Hash)>,
+    ) -> Result<Produced, String> {
+        let disk = self
+            .engine
+            .disk
+            .as_ref()
+            .filter(|_| values.iter().all(|(_, v)| self.engine.registry.decoder(v.type_name()).is_some()));
+        let mut outputs = Vec::new();
+        let mut stored_all = disk.is_some();
+        for (port, v) in values {
+            let stored = match disk.filter(|_| stored_all).map(|d| d.store_value(v.as_ref())) {
+                Some(Ok(x)) => Some(x),
+                Some(Err(e)) => {
+                    self.note(format!("node `{}`: result not cached: {e}", gn.name));
+                    stored_all = false;
+                    None
+                }
+                None => None,
+            };
+            let o = match stored {
+                Some((h, len)) => {
+                    let ty = v.type_name();
+                    Output::new(port, ty, h, Some(v)).stored(len)
+                }
+                None => {
+                    let h = content_hash(v.as_ref()).map_err(|e| format!("cannot hash output `{port}`: {e}"))?;
+                    Output::new(port, v.type_name(), h, Some(v))
+                }
+            };
+            outputs.push(o);
+        }
+        if let (Some(d), true) = (disk, stored_all) {
+            let entry: Vec<(&str, &str, Hash, u64)> =
+                outputs.iter().map(|o| (o.port.as_str(), o.ty.as_str(), o.hash, o.stored_bytes)).collect();
+            if let Err(e) = d.store_node(key, &entry, &files) {
+                self.note(format!("node `{}`: result not cached: {e}", gn.name));
+            }
+        }
+        Ok(Produced { outputs, files })
+    }
+
+    /// The value of output `port` of node `m`, loading it from the disk
+    /// cache if needed. A cached object found corrupt when loaded is removed
+    /// and `m` re-runs to produce it again.
+    fn input_value(&self, m: usize, port: &str, file_backed: bool) -> Result<(Value, Hash), InputError> {
+        loop {
+            let name = &self.graph.nodes[m].name;
+            let p = self.produced(m).ok_or_else(|| InputError::Skipped(format!("input `{name}` failed")))?;
+            let o = p.output(port).expect("validated output port");
+            match self.load_output(o, file_backed) {
+                Ok(v) => return Ok((v, o.hash)),
+                Err(LoadError::Corrupt(reason)) => {
+                    self.note(format!("node `{name}`: discarded a corrupt cache entry ({reason}); re-running it"));
+                    self.rerun(m, &p)?;
+                }
+                Err(LoadError::Refused(reason)) => {
+                    return Err(InputError::Failed(format!("cannot load input `{name}`: {reason}")))
+                }
+            }
+        }
+    }
+
+    fn load_output(&self, o: &Output, file_backed: bool) -> Result<Value, LoadError> {
+        let fb = file_backed && self.engine.registry.file_decoder(&o.ty).is_some();
+        o.get_or_load(fb, |fb| match &self.engine.disk {
+            Some(d) => d.load(o, &self.engine.registry, self.opts.memory_budget, fb),
+            None => Err(LoadError::Refused("the value is not in memory and there is no disk cache".into())),
+        })
+    }
+
+    /// Runs node `m` again because its cached value `failed` was corrupt.
+    fn rerun(&self, m: usize, failed: &Arc<Produced>) -> Result<(), InputError> {
+        let _one = self.reruns[m].lock().unwrap();
+        let (key, same) = {
+            let slot = self.slots[m].lock().unwrap();
+            let s = slot.as_ref().expect("a producer resolves before its dependents");
+            (s.key, s.produced.as_ref().is_some_and(|p| Arc::ptr_eq(p, failed)))
+        };
+        if !same {
+            return Ok(()); // another dependent re-ran it meanwhile
+        }
+        let key = key.expect("a cached node has a key");
+        let t0 = Instant::now();
+        let result = self.execute(m, key);
+        let mut slot = self.slots[m].lock().unwrap();
+        let s = slot.as_mut().unwrap();
+        s.seconds += t0.elapsed().as_secs_f64();
+        match result {
+            Ok((p, key)) => {
+                s.status = Status::Ran;
+                s.key = Some(key);
+                s.produced = Some(p);
+                Ok(())
+            }
+            Err((status, _, e)) => {
+                s.status = status;
+                s.produced = None;
+                s.error = Some(e.clone());
+                Err(InputError::Skipped(format!("input `{}` failed: {e}", self.graph.nodes[m].name)))
+            }
+        }
     }
 }
 
-/// Whether every file a cached run wrote is still there with the same content.
-fn files_intact(out_dir: &Path, files: &[(PathBuf, Hash)]) -> bool {
-    files.iter().all(|(f, h)| std::fs::read(out_dir.join(f)).is_ok_and(|b| blake3::hash(&b) == *h))
-}
-
 /// The key of node `n` given the content hashes of its inputs (per binding,
-/// in port order). Reads the declared input files.
-fn node_key(graph: &Graph, n: usize, inputs: &[Vec<Hash>]) -> Result<Hash, String> {
+/// in port order) and of its declared files (in declaration order).
+fn node_key(graph: &Graph, n: usize, inputs: &[Vec<Hash>], files: &[Hash]) -> Hash {
     let gn = &graph.nodes[n];
     let mut h = blake3::Hasher::new();
     let put = |h: &mut blake3::Hasher, b: &[u8]| {
@@ -506,12 +804,11 @@ fn node_key(graph: &Graph, n: usize, inputs: &[Vec<Hash>]) -> Result<Hash, Strin
             }
         }
     }
-    for (fi, path) in &gn.files {
-        let bytes = std::fs::read(path).map_err(|e| format!("cannot read input file {}: {e}", path.display()))?;
+    for ((fi, _), fh) in gn.files.iter().zip(files) {
         put(&mut h, fi.field.as_bytes());
-        h.update(blake3::hash(&bytes).as_bytes());
+        h.update(fh.as_bytes());
     }
-    Ok(h.finalize())
+    h.finalize()
 }
 
 /// Node indices in dependency order (the graph is validated acyclic); ties in file order.
