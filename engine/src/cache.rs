@@ -74,6 +74,7 @@ pub struct Output {
     backed: Mutex<Option<Value>>,
     /// Held while loading, so concurrent readers load once.
     loading: Mutex<()>,
+    resident: std::sync::atomic::AtomicU64,
 }
 
 impl Output {
@@ -84,6 +85,7 @@ impl Output {
             hash,
             stored_bytes: 0,
             stored: false,
+            resident: std::sync::atomic::AtomicU64::new(value.as_ref().map_or(0, |v| v.resident_bytes())),
             value: Mutex::new(value),
             backed: Mutex::new(None),
             loading: Mutex::new(()),
@@ -102,11 +104,10 @@ impl Output {
         self.value.lock().unwrap().clone()
     }
 
-    /// Bytes held in memory by the loaded forms.
+    /// Bytes held in memory by the loaded forms (asked of the value once,
+    /// when it is set).
     pub fn resident_bytes(&self) -> u64 {
-        let a = self.value.lock().unwrap().as_ref().map_or(0, |v| v.resident_bytes());
-        let b = self.backed.lock().unwrap().as_ref().map_or(0, |v| v.resident_bytes());
-        a + b
+        self.resident.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// (size for a memory estimate, bytes a load into memory would add).
@@ -119,10 +120,10 @@ impl Output {
 
     /// Drops the loaded forms (they can be loaded again); returns the bytes freed.
     pub(crate) fn unload(&self) -> u64 {
-        let freed = self.resident_bytes();
+        let Ok(_one) = self.loading.try_lock() else { return 0 }; // being loaded: in use
         *self.value.lock().unwrap() = None;
         *self.backed.lock().unwrap() = None;
-        freed
+        self.resident.swap(0, std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The value, loading it with `load(file_backed)` when it is not in
@@ -142,6 +143,7 @@ impl Output {
             return Ok(v);
         }
         let v = load(file_backed)?;
+        self.resident.fetch_add(v.resident_bytes(), std::sync::atomic::Ordering::Relaxed);
         *cell.lock().unwrap() = Some(v.clone());
         Ok(v)
     }
@@ -408,9 +410,11 @@ impl DiskCache {
 
     /// Reads, verifies and decodes one stored output. With `file_backed`
     /// and a file decoder registered for its type, the value is opened for
-    /// positioned reads instead of decoded into memory (its payload is
-    /// still checked once, in bounded chunks). An in-memory decode is
-    /// refused before reading when the payload exceeds `budget`. A failing
+    /// positioned reads instead of decoded into memory; a stream decoder
+    /// decodes into memory from the file without a copy of the payload.
+    /// Either way the payload is checked first, in bounded chunks. A
+    /// buffered decode is refused before reading when the payload exceeds
+    /// `budget` (stream decoders check their own allocations). A failing
     /// object is removed; the error says why.
     pub fn load(&self, out: &Output, registry: &Registry, budget: u64, file_backed: bool) -> Result<Value, LoadError> {
         let opath = self.object_path(&out.hash);
@@ -428,7 +432,7 @@ impl DiskCache {
         let corrupt = |m: String| LoadError::Corrupt(m);
         let (mut f, h) = self.open_object(&out.hash, &out.ty).map_err(|e| corrupt(e.to_string()))?;
         let covered = h.checksum == [0u8; 32];
-        let file_decoder = registry.file_decoder(&out.ty).filter(|_| file_backed);
+        let file_decoder = registry.file_decoder(&out.ty).filter(|_| file_backed).or(registry.stream_decoder(&out.ty));
         let value = if let Some(dec) = file_decoder {
             // One bounded pass over the payload checks it before use.
             let mut content = hash_prefix(&out.ty);

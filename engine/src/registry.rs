@@ -32,6 +32,7 @@ pub struct Registry {
     kinds: BTreeMap<&'static str, Arc<dyn ErasedKind>>,
     decoders: BTreeMap<String, Decoder>,
     file_decoders: BTreeMap<String, FileDecoder>,
+    stream_decoders: BTreeMap<String, FileDecoder>,
 }
 
 impl std::fmt::Debug for Registry {
@@ -92,6 +93,19 @@ impl Registry {
 
     pub fn file_decoder(&self, type_name: &str) -> Option<FileDecoder> {
         self.file_decoders.get(type_name).copied()
+    }
+
+    /// Registers a decoder that reads a cached value of `type_name` into
+    /// memory straight from its object file (positioned reads), so a large
+    /// value is not held twice (payload bytes and decoded value) while it
+    /// loads. Used instead of the byte decoder when registered.
+    pub fn register_stream_decoder(&mut self, type_name: &str, decoder: FileDecoder) -> &mut Self {
+        self.stream_decoders.insert(type_name.to_string(), decoder);
+        self
+    }
+
+    pub fn stream_decoder(&self, type_name: &str) -> Option<FileDecoder> {
+        self.stream_decoders.get(type_name).copied()
     }
 
     /// Every registered kind, sorted by name.

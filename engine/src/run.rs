@@ -397,6 +397,7 @@ impl Engine {
             })
             .collect();
         drop(shared);
+        self.memory.lock().unwrap().trim(opts.memory_budget / 2);
         drop(lock);
         let mut notes = notes.into_inner().unwrap();
         if let Some(d) = &self.disk {

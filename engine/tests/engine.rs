@@ -27,6 +27,9 @@ impl Data for Numbers {
             w.f64(*x);
         }
     }
+    fn resident_bytes(&self) -> u64 {
+        self.0.len() as u64 * 8
+    }
     fn as_any(&self) -> &dyn Any {
         self
     }
@@ -253,9 +256,85 @@ impl Node for Names {
     }
 }
 
+/// Metrics with an exact figure (the sum of its input) and a measured
+/// time that differs on every run; `salt` changes its key and nothing else.
+struct Timed;
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TimedParams {
+    salt: u32,
+}
+impl Node for Timed {
+    const KIND: &'static str = "Timed";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "sum, and how long it took";
+    const INPUTS: &'static [Port] = &[Port::new("input", NUMBERS, "")];
+    const OUTPUTS: &'static [Port] = &[Port::new("metrics", &["Metrics"], "")];
+    type Params = TimedParams;
+    fn run(_: &TimedParams, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let t0 = std::time::Instant::now();
+        let sum: f64 = ctx.input::<Numbers>("input")?.0.iter().sum();
+        std::thread::sleep(Duration::from_millis(2));
+        let mut m = Metrics::new();
+        m.set("sum", sum).set("sum_seconds", t0.elapsed().as_secs_f64());
+        ctx.output("metrics", m);
+        Ok(())
+    }
+}
+
+/// Reads metrics: the number of figures and their total.
+struct Figures;
+impl Node for Figures {
+    const KIND: &'static str = "Figures";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "every figure of some metrics as numbers";
+    const INPUTS: &'static [Port] = &[Port::new("metrics", &["Metrics"], "")];
+    const OUTPUTS: &'static [Port] = &[Port::new("out", NUMBERS, "")];
+    type Params = NoParams;
+    fn run(_: &NoParams, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let m = ctx.input::<Metrics>("metrics")?;
+        ctx.output("out", Numbers(m.0.values().copied().collect()));
+        Ok(())
+    }
+}
+
+/// Declares a memory estimate and records how many run at once.
+struct Heavy;
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct HeavyParams {
+    bytes: u64,
+    id: u32,
+}
+static HEAVY_NOW: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static HEAVY_MAX: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+impl Node for Heavy {
+    const KIND: &'static str = "Heavy";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "sleeps, having declared it needs `bytes` of memory";
+    const INPUTS: &'static [Port] = &[];
+    const OUTPUTS: &'static [Port] = &[Port::new("out", NUMBERS, "")];
+    type Params = HeavyParams;
+    fn memory_estimate(p: &HeavyParams, _: &InputSizes) -> u64 {
+        p.bytes
+    }
+    fn run(p: &HeavyParams, ctx: &mut Ctx) -> Result<(), NodeError> {
+        use std::sync::atomic::Ordering::SeqCst;
+        let now = HEAVY_NOW.fetch_add(1, SeqCst) + 1;
+        HEAVY_MAX.fetch_max(now, SeqCst);
+        std::thread::sleep(Duration::from_millis(150));
+        HEAVY_NOW.fetch_sub(1, SeqCst);
+        ctx.output("out", Numbers(vec![p.id as f64]));
+        Ok(())
+    }
+}
+
 fn registry() -> Registry {
     let mut r = Registry::new();
-    r.register::<Blend>()
+    r.register::<Timed>()
+        .register::<Figures>()
+        .register::<Heavy>()
+        .register::<Blend>()
         .register::<Read>()
         .register::<Names>()
         .register::<Scale>()
@@ -940,4 +1019,198 @@ fn inputs_a_node_declares_unused_are_never_computed_and_a_wrong_count_is_a_recip
     let errs = engine.load(&f.path("bad.ron")).unwrap_err();
     let src = text("[1.0]");
     assert_error(&errs, Some("blend"), pos(&src, "[\"sa\"", 0), "input `inputs`: 2 references for 1 weights");
+}
+
+#[test]
+fn timing_metrics_are_out_of_the_content_hash_so_a_rerun_reproducing_the_exact_metrics_backdates() {
+    let f = Fixture::new();
+    let recipe = |salt: u32| {
+        format!(
+            r#"Recipe(version: 2, nodes: {{"ra": Read(path: "a.txt"), "t": Timed(input: "ra", salt: {salt}), "fig": Figures(metrics: "t")}}, outputs: ["fig", "t"])"#
+        )
+    };
+    let g = f.load(&f.engine(), "r.ron", &recipe(1));
+    let first = f.engine().run(&g, &f.opts()).unwrap();
+    assert_eq!(first.with_status(Status::Ran), ["ra", "t", "fig"]);
+    let g = f.load(&f.engine(), "r.ron", &recipe(2));
+    let second = f.engine().run(&g, &f.opts()).unwrap();
+    // `t` re-ran and measured another time, but its exact figures are the
+    // same: `fig` is keyed on them only and comes from cache.
+    assert_eq!(second.with_status(Status::Ran), ["t"]);
+    assert_eq!(second.status("fig"), Some(Status::Cached));
+    let secs = |r: &RunReport| r.node("t").unwrap().metrics.as_ref().unwrap()["sum_seconds"];
+    assert_ne!(secs(&first), secs(&second), "the report keeps the new timing");
+    assert_eq!(second.node("t").unwrap().metrics.as_ref().unwrap()["sum"], 6.0);
+    // An exact figure that changes still ripples.
+    f.write("a.txt", "1 2 4");
+    let third = f.engine().run(&g, &f.opts()).unwrap();
+    assert_eq!(third.with_status(Status::Ran), ["ra", "t", "fig"]);
+}
+
+fn entries(dir: &std::path::Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| !p.file_name().unwrap().to_string_lossy().starts_with('.'))
+        .collect();
+    v.sort();
+    v
+}
+
+fn swap(a: &std::path::Path, b: &std::path::Path) {
+    let tmp = a.with_extension("swap");
+    std::fs::rename(a, &tmp).unwrap();
+    std::fs::rename(b, a).unwrap();
+    std::fs::rename(&tmp, b).unwrap();
+}
+
+#[test]
+fn swapped_cache_entries_are_detected_by_the_key_and_hash_they_carry_and_recomputed() {
+    let f = Fixture::new();
+    let g = f.load(&f.engine(), "r.ron", CHAIN);
+    let want = outputs_of(&f.engine().run(&g, &f.opts()).unwrap());
+    // Swap every pair of node entries, then every pair of objects.
+    for sub in ["nodes", "objects"] {
+        let e = entries(&f.cache().join(sub));
+        assert!(e.len() >= 6, "{e:?}");
+        for pair in e.chunks_exact(2) {
+            swap(&pair[0], &pair[1]);
+        }
+        let r = f.engine().run(&g, &f.opts()).unwrap();
+        assert!(!r.with_status(Status::Ran).is_empty(), "{sub}: swapped entries must not be served");
+        assert!(r.notes.iter().any(|n| n.contains("swapped entry")), "{sub}: {:?}", r.notes);
+        assert_eq!(outputs_of(&r), want, "{sub}: results are the true ones");
+        let again = f.engine().run(&g, &f.opts()).unwrap();
+        assert_eq!(again.with_status(Status::Cached).len(), 7, "{sub}: repaired");
+        assert_eq!(outputs_of(&again), want);
+    }
+}
+
+#[test]
+fn cache_objects_that_are_symlinks_fifos_or_oversized_are_refused_by_type_and_size_without_reading() {
+    let f = Fixture::new();
+    let g = f.load(&f.engine(), "r.ron", CHAIN);
+    let want = outputs_of(&f.engine().run(&g, &f.opts()).unwrap());
+    let objects = entries(&f.cache().join("objects"));
+    assert!(objects.len() >= 3);
+    // A symlink to /dev/zero, a FIFO, and a 3 GB sparse file with a valid header.
+    std::fs::remove_file(&objects[0]).unwrap();
+    std::os::unix::fs::symlink("/dev/zero", &objects[0]).unwrap();
+    std::fs::remove_file(&objects[1]).unwrap();
+    let c = std::ffi::CString::new(objects[1].as_os_str().as_encoded_bytes()).unwrap();
+    assert_eq!(unsafe { libc_mkfifo(c.as_ptr(), 0o644) }, 0);
+    std::fs::File::options().write(true).open(&objects[2]).unwrap().set_len(3 << 30).unwrap();
+    let opts = RunOptions { memory_budget: 64 << 20, ..f.opts() };
+    let r = f.engine().run(&g, &opts).unwrap();
+    assert!(!r.failed(), "{:?}", r.nodes);
+    assert_eq!(outputs_of(&r), want);
+    let notes = r.notes.join("\n");
+    assert!(notes.contains("symbolic link"), "{notes}");
+    assert!(notes.contains("not a regular file (a FIFO)"), "{notes}");
+    assert!(notes.contains("truncated or padded"), "{notes}");
+    let again = f.engine().run(&g, &f.opts()).unwrap();
+    assert_eq!(again.with_status(Status::Cached).len(), 7);
+}
+
+extern "C" {
+    #[link_name = "mkfifo"]
+    fn libc_mkfifo(path: *const std::ffi::c_char, mode: u32) -> i32;
+}
+
+#[test]
+fn a_cached_value_is_read_only_when_a_running_node_needs_it_and_a_corrupt_one_is_recomputed_then() {
+    let f = Fixture::new();
+    let g = f.load(&f.engine(), "r.ron", CHAIN);
+    let want = outputs_of(&f.engine().run(&g, &f.opts()).unwrap());
+    // Flip the last payload byte of every object holding Numbers (headers
+    // intact): a fully cached run never reads them, so it notices nothing.
+    let mut flipped = 0;
+    for o in entries(&f.cache().join("objects")) {
+        let mut b = std::fs::read(&o).unwrap();
+        if b.windows(7).any(|w| w == b"Numbers") {
+            let last = b.len() - 1;
+            b[last] ^= 0x01;
+            std::fs::write(&o, &b).unwrap();
+            flipped += 1;
+        }
+    }
+    assert!(flipped >= 4);
+    let r = f.engine().run(&g, &f.opts()).unwrap();
+    assert_eq!(r.with_status(Status::Cached).len(), 7);
+    assert!(r.notes.is_empty(), "nothing was read: {:?}", r.notes);
+    // A downstream edit makes `write` run: it reads `sum`, finds it corrupt,
+    // and `sum` re-runs from its own (also corrupt) inputs, and so on.
+    let edited = CHAIN.replace(r#"path: "sum.txt""#, r#"path: "sum2.txt""#);
+    let g = f.load(&f.engine(), "r.ron", &edited);
+    let r = f.engine().run(&g, &f.opts()).unwrap();
+    assert!(!r.failed(), "{:?}", r.nodes);
+    assert_eq!(std::fs::read_to_string(f.path("out/sum2.txt")).unwrap(), "8\n15\n22\n");
+    assert!(r.with_status(Status::Ran).contains(&"sum"), "{:?}", r.with_status(Status::Ran));
+    assert!(r.notes.iter().any(|n| n.contains("re-running it")), "{:?}", r.notes);
+    assert_eq!(r.status("stats"), Some(Status::Cached));
+    let _ = want;
+}
+
+#[test]
+fn nodes_run_in_parallel_only_while_their_memory_estimates_fit_the_budget() {
+    use std::sync::atomic::Ordering::SeqCst;
+    let f = Fixture::new();
+    let recipe = |bytes: u64| {
+        format!(
+            r#"Recipe(version: 2, nodes: {{"a": Heavy(bytes: {bytes}, id: 1), "b": Heavy(bytes: {bytes}, id: 2), "s": Sum(inputs: ["a", "b"])}}, outputs: ["s"])"#
+        )
+    };
+    let mut max = Vec::new();
+    for bytes in [600, 400] {
+        HEAVY_MAX.store(0, SeqCst);
+        let engine = Engine::new(registry());
+        let g = f.load(&engine, "h.ron", &recipe(bytes));
+        let opts = RunOptions { threads: Some(2), memory_budget: 1000, ..f.opts() };
+        let r = engine.run(&g, &opts).unwrap();
+        assert!(!r.failed(), "{:?}", r.nodes);
+        max.push(HEAVY_MAX.load(SeqCst));
+    }
+    assert_eq!(max, [1, 2], "two 600-byte nodes under a 1000-byte budget run one at a time; two 400-byte ones together");
+}
+
+#[test]
+fn the_in_memory_cache_is_bounded_by_the_memory_budget_and_reloads_what_it_dropped() {
+    let f = Fixture::new();
+    let engine = Engine::new(registry()).with_disk_cache(&f.cache(), 1 << 30).unwrap();
+    let g = f.load(&engine, "r.ron", CHAIN);
+    let want = outputs_of(&engine.run(&g, &f.opts()).unwrap());
+    let unbounded = engine.resident_bytes();
+    assert!(unbounded >= 6 * 24, "{unbounded}");
+    let tight = RunOptions { memory_budget: 60, ..f.opts() };
+    let small = Engine::new(registry()).with_disk_cache(&f.cache(), 1 << 30).unwrap();
+    f.write("b.txt", "10 20 31");
+    let r = small.run(&g, &tight).unwrap();
+    assert!(!r.failed(), "{:?}", r.nodes);
+    assert!(small.resident_bytes() <= 30, "{} bytes kept in memory", small.resident_bytes());
+    f.write("b.txt", "10 20 30");
+    assert_eq!(outputs_of(&small.run(&g, &tight).unwrap()), want);
+}
+
+#[test]
+fn an_input_that_is_a_fifo_or_directory_fails_its_node_without_blocking() {
+    let f = Fixture::new();
+    let c = std::ffi::CString::new(f.path("fifo.txt").as_os_str().as_encoded_bytes()).unwrap();
+    assert_eq!(unsafe { libc_mkfifo(c.as_ptr(), 0o644) }, 0);
+    std::fs::create_dir(f.path("dir.txt")).unwrap();
+    let engine = f.engine();
+    for (name, what) in [("fifo.txt", "a FIFO"), ("dir.txt", "a directory")] {
+        let text = format!(r#"Recipe(version: 2, nodes: {{"r": Read(path: "{name}")}}, outputs: ["r"])"#);
+        f.write("x.ron", &text);
+        let g = match engine.load(&f.path("x.ron")) {
+            Ok(g) => g,
+            Err(e) => {
+                // Refused at load time is as good.
+                assert!(e.to_string().contains(name), "{e}");
+                continue;
+            }
+        };
+        let r = engine.run(&g, &f.opts()).unwrap();
+        let err = r.node("r").unwrap().error.clone().unwrap_or_default();
+        assert!(err.contains(what), "{err}");
+    }
 }

@@ -3,9 +3,10 @@
 //! lossless (f32 bits), and checked on decode.
 
 use crate::{Btf, Image, Sampling};
-use meso_engine::codec::{Reader, Writer};
-use meso_engine::{CodecError, Data, Value};
+use meso_engine::codec::{write_f32s, Reader, Writer};
+use meso_engine::{CodecError, Data, ObjectFile, Value};
 use std::any::Any;
+use std::io::{self, Write};
 use std::sync::Arc;
 
 /// Cache encoding of a sampling, shared by every value that carries one.
@@ -35,14 +36,17 @@ impl Data for Image {
         "Image"
     }
     fn encode(&self, out: &mut Vec<u8>) {
-        let mut w = Writer::new(out);
-        w.u64(self.width() as u64);
-        w.u64(self.height() as u64);
-        w.u64(self.channels() as u64);
-        for n in self.names() {
-            w.str(n);
-        }
-        w.f32s(self.data());
+        self.put_header(out);
+        Writer::new(out).f32s(self.data());
+    }
+    fn encode_to(&self, w: &mut dyn Write) -> io::Result<()> {
+        let mut head = Vec::new();
+        self.put_header(&mut head);
+        w.write_all(&head)?;
+        write_f32s(w, self.data())
+    }
+    fn resident_bytes(&self) -> u64 {
+        self.data().len() as u64 * 4 + 64
     }
     fn as_any(&self) -> &dyn Any {
         self
@@ -50,6 +54,16 @@ impl Data for Image {
 }
 
 impl Image {
+    fn put_header(&self, out: &mut Vec<u8>) {
+        let mut w = Writer::new(out);
+        w.u64(self.width() as u64);
+        w.u64(self.height() as u64);
+        w.u64(self.channels() as u64);
+        for n in self.names() {
+            w.str(n);
+        }
+    }
+
     /// Decoder registered with the engine for the disk cache.
     pub fn decode_value(bytes: &[u8]) -> Result<Value, CodecError> {
         let mut r = Reader::new(bytes, "Image");
@@ -71,17 +85,32 @@ impl Data for Btf {
         "Btf"
     }
     fn encode(&self, out: &mut Vec<u8>) {
-        let mut w = Writer::new(out);
-        w.u64(self.width() as u64);
-        w.u64(self.height() as u64);
-        w.u64(self.channels() as u64);
-        put_sampling(&mut w, self.views());
-        put_sampling(&mut w, self.lights());
-        w.f32s(self.data());
+        put_btf_header(out, self.width(), self.height(), self.channels(), self.views(), self.lights());
+        Writer::new(out).f32s(self.data());
+    }
+    fn encode_to(&self, w: &mut dyn Write) -> io::Result<()> {
+        let mut head = Vec::new();
+        put_btf_header(&mut head, self.width(), self.height(), self.channels(), self.views(), self.lights());
+        w.write_all(&head)?;
+        write_f32s(w, self.data())
+    }
+    fn resident_bytes(&self) -> u64 {
+        self.bytes() + (self.views().len() + self.lights().len()) as u64 * 16
     }
     fn as_any(&self) -> &dyn Any {
         self
     }
+}
+
+/// The cache encoding of a dense BTF up to its samples (which follow as a
+/// length-prefixed f32 list): shape, then the two samplings.
+pub(crate) fn put_btf_header(out: &mut Vec<u8>, w: usize, h: usize, c: usize, views: &Sampling, lights: &Sampling) {
+    let mut wr = Writer::new(out);
+    wr.u64(w as u64);
+    wr.u64(h as u64);
+    wr.u64(c as u64);
+    put_sampling(&mut wr, views);
+    put_sampling(&mut wr, lights);
 }
 
 impl Btf {
@@ -96,6 +125,29 @@ impl Btf {
         let data = r.f32s()?;
         r.finish()?;
         Btf::from_data(w, h, c, views, lights, data)
+            .map(|b| Arc::new(b) as Value)
+            .map_err(|e| CodecError::new("Btf", e.to_string()))
+    }
+
+    /// Stream decoder registered with the engine: reads a cached BTF into
+    /// memory from its object file in bounded chunks, so loading it holds
+    /// one copy of the samples, not the payload bytes as well.
+    pub fn decode_file(obj: ObjectFile) -> Result<Value, CodecError> {
+        let (head, n) = crate::btf::cached::read_header(&obj)?;
+        let err = |e: std::io::Error| CodecError::new("Btf", e.to_string());
+        let mut data = Vec::new();
+        data.try_reserve_exact(n).map_err(|e| CodecError::new("Btf", e.to_string()))?;
+        let mut buf = vec![0u8; 1 << 20];
+        let mut at = head.data_offset;
+        let mut left = n * 4;
+        while left > 0 {
+            let k = left.min(buf.len());
+            obj.read_at(at, &mut buf[..k]).map_err(err)?;
+            data.extend(buf[..k].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())));
+            at += k as u64;
+            left -= k;
+        }
+        Btf::from_data(head.width, head.height, head.channels, head.views, head.lights, data)
             .map(|b| Arc::new(b) as Value)
             .map_err(|e| CodecError::new("Btf", e.to_string()))
     }

@@ -67,6 +67,9 @@ pub fn as_source(v: &Value) -> Option<&dyn BtfSource> {
     if let Some(d) = any.downcast_ref::<crate::formats::Dfmf>() {
         return Some(d);
     }
+    if let Some(c) = any.downcast_ref::<crate::btf::CachedBtf>() {
+        return Some(c);
+    }
     None
 }
 

@@ -21,6 +21,8 @@ pub use self::image::describe_file;
 pub fn register(reg: &mut meso_engine::Registry) {
     reg.register_decoder("Image", crate::Image::decode_value);
     reg.register_decoder("Btf", crate::Btf::decode_value);
+    reg.register_stream_decoder("Btf", crate::Btf::decode_file);
+    reg.register_file_decoder("Btf", crate::btf::CachedBtf::open);
     reg.register_decoder("Metrics", meso_engine::Metrics::decode);
     reg.register_decoder("Factorized", crate::factorize::Factorized::decode_value);
     reg.register_decoder("Frames", crate::align::Frames::decode_value);

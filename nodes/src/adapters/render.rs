@@ -15,6 +15,7 @@ impl Node for Render {
     const DOC: &'static str = "Preview render of a dense or compressed BTF on a plane or a sphere";
     const INPUTS: &'static [Port] = &[Port::new("btf", BTF_TYPES, "what to render")];
     const OUTPUTS: &'static [Port] = &[Port::new("image", &["Image"], "linear RGB render")];
+    const FILE_BACKED_INPUTS: &'static [&'static str] = &["btf"];
     type Params = RenderParams;
 
     fn check(p: &Self::Params) -> Result<(), ParamError> {

@@ -2,11 +2,13 @@
 //! [`BtfSource`] view that dense and factorized BTFs share, so renders,
 //! analogies and metrics work on either without densifying.
 
+pub(crate) mod cached;
 mod dense;
 mod half;
 mod sampling;
 mod triangulation;
 
+pub use cached::CachedBtf;
 pub use dense::{Btf, DEFAULT_MEMORY_BUDGET};
 pub use half::{HalfBtf, HalfError};
 pub use sampling::{Direction, Sampling};

@@ -927,6 +927,12 @@ impl Data for Dfmf {
             put_factors(&mut w, &ch.sv);
         }
     }
+    /// Counted from the encoding (once per value: the engine keeps the figure).
+    fn resident_bytes(&self) -> u64 {
+        let mut bytes = Vec::new();
+        self.encode(&mut bytes);
+        bytes.len() as u64
+    }
     fn as_any(&self) -> &dyn Any {
         self
     }
