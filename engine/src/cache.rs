@@ -790,16 +790,26 @@ fn parse_node(bytes: &[u8]) -> Result<(Hash, NodeEntry), String> {
 }
 
 /// Describes a cache entry file for `meso inspect`, or `None` if `bytes` is
-/// not one. `bytes` may be just the file's beginning: an object's payload
-/// is not needed to describe it.
+/// not one.
 pub fn describe_entry(bytes: &[u8]) -> Option<String> {
     if bytes.len() >= 12 && &bytes[..8] == OBJECT_MAGIC {
         let version = u32::from_le_bytes(bytes[8..12].try_into().ok()?);
         let mut r = Reader::new(&bytes[12..], "cache object");
         let t = r.string().ok()?;
-        let _name = r.bytes_fixed(32).ok()?;
+        let name = <[u8; 32]>::try_from(r.bytes_fixed(32).ok()?).ok()?;
         let len = r.u64().ok()?;
-        return Some(format!("meso cache object (format {version}): {t}, {len} payload bytes"));
+        let sum = <[u8; 32]>::try_from(r.bytes_fixed(32).ok()?).ok()?;
+        let payload = &bytes[12 + r.position()..];
+        let ok = payload.len() as u64 == len
+            && if sum == [0u8; 32] {
+                value_hash(&t, payload).as_bytes() == &name
+            } else {
+                blake3::hash(payload).as_bytes() == &sum
+            };
+        return Some(format!(
+            "meso cache object (format {version}): {t}, {len} payload bytes, checksum {}",
+            if ok { "ok" } else { "BAD" }
+        ));
     }
     if bytes.len() >= 12 && &bytes[..8] == NODE_MAGIC {
         return Some(match parse_node(bytes) {

@@ -9,6 +9,7 @@ use meso_engine::*;
 use serde::{Deserialize, Serialize};
 use std::any::Any;
 use std::ops::ControlFlow;
+use std::os::unix::fs::FileExt;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -1213,4 +1214,26 @@ fn an_input_that_is_a_fifo_or_directory_fails_its_node_without_blocking() {
         let err = r.node("r").unwrap().error.clone().unwrap_or_default();
         assert!(err.contains(what), "{err}");
     }
+}
+
+#[test]
+fn an_input_file_with_unchanged_size_mtime_and_inode_is_not_hashed_again() {
+    let f = Fixture::new();
+    // Old enough that its stamp is trusted.
+    let old = std::time::SystemTime::now() - Duration::from_secs(60);
+    let set_old = || std::fs::File::options().write(true).open(f.path("a.txt")).unwrap().set_modified(old).unwrap();
+    set_old();
+    let g = f.load(&f.engine(), "r.ron", CHAIN);
+    f.engine().run(&g, &f.opts()).unwrap();
+    // Same size, same inode, mtime put back: the memo (kept in the cache)
+    // vouches for it, so nothing re-runs although the bytes differ. This is
+    // the documented trade: the stamp stands for the content.
+    std::fs::File::options().write(true).open(f.path("a.txt")).unwrap().write_all_at(b"4", 0).unwrap();
+    set_old();
+    let r = f.engine().run(&g, &f.opts()).unwrap();
+    assert_eq!(r.with_status(Status::Cached).len(), 7);
+    // Any change of the stamp re-hashes it.
+    f.write("a.txt", "4 2 3");
+    let r = f.engine().run(&g, &f.opts()).unwrap();
+    assert_eq!(r.with_status(Status::Ran), ["ra", "sa", "sum", "stats", "write"]);
 }
