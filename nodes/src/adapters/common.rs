@@ -21,7 +21,8 @@ fn view<T: BtfSource + 'static>(a: &dyn Any) -> Option<&dyn BtfSource> {
 /// the value's type name (the engine stays BTF-agnostic; a new source type
 /// is one line here and one in [`BTF_TYPES`]).
 const SOURCES: &[(&str, View)] = &[
-    ("Btf", view::<crate::Btf>),
+    // A dense BTF is either in memory or read from its cache object.
+    ("Btf", |a| view::<crate::Btf>(a).or_else(|| view::<crate::btf::CachedBtf>(a))),
     ("Factorized", view::<crate::factorize::Factorized>),
     ("Dfmf", view::<crate::formats::Dfmf>),
     ("BdifFile", view::<crate::formats::BdifFile>),
