@@ -55,7 +55,10 @@ pub fn json_number(x: f64) -> serde_json::Value {
     })
 }
 
-/// Reads what [`to_json`] writes.
+/// Reads what [`to_json`] writes. Numbers parse back to the very f64 that
+/// was written: serde_json's `float_roundtrip` feature (enabled in the
+/// workspace) makes its parser exact, where the default fast path can land
+/// one unit in the last place off.
 pub fn from_json(text: &str) -> Result<Expected, String> {
     let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("not JSON: {e}"))?;
     let obj = v.as_object().ok_or("expected an object { \"node\": { \"metric\": value } }")?;
@@ -136,6 +139,26 @@ mod tests {
         let back = from_json(&to_json(&e)).unwrap();
         assert!(compare(&e, &back, 0.0).is_empty(), "{:?}", compare(&e, &back, 0.0));
         assert_eq!(back["a"]["rmse"], 0.1 + 0.2);
+    }
+
+    /// Values whose shortest form the default (inexact) serde_json parser
+    /// read back one ulp off, and a sweep of awkward magnitudes.
+    #[test]
+    fn every_f64_parses_back_to_the_same_bits() {
+        let mut values = vec![123.07283474182991, 123.07283474182992, 0.1 + 0.2, 5e-324, f64::MAX, f64::MIN_POSITIVE];
+        let mut x = 0.9876543210123457f64;
+        for i in 0..20_000 {
+            x = (x * 6364136223846793005.0 + 1442695040888963407.0) % 1.0e3;
+            let scale = 10f64.powi((i % 40) - 20);
+            values.push(x * scale);
+            values.push(-f64::from_bits(x.to_bits() ^ (i as u64)) * scale);
+        }
+        let e: Expected =
+            [("n".to_string(), values.iter().enumerate().map(|(i, &v)| (format!("m{i:05}"), v)).collect())].into();
+        let back = from_json(&to_json(&e)).unwrap();
+        for (k, v) in &e["n"] {
+            assert_eq!(back["n"][k].to_bits(), v.to_bits(), "{k}: {v:?} read back as {:?}", back["n"][k]);
+        }
     }
 
     #[test]
