@@ -3,7 +3,7 @@
 //! that makes a source follow an edited feature image) and `ApplyMap` /
 //! `ApplyMapImage` (gather a BTF or any per-texel map through it).
 
-use super::common::{dense, source, unwrap_any, AnyBtf, BTF_TYPES};
+use super::common::{dense, over_budget, source, unwrap_any, AnyBtf, BTF_TYPES};
 use crate::analogy::{apply_to_btf, apply_to_dfmf, apply_to_factorized, apply_to_image, apply_to_source};
 use crate::analogy::{btf_features, btf_features_factors, prepare_source, synthesize, AnalogyParams};
 use crate::analogy::{BtfFeatureMethod, CoordMap, SourceIndex, SourceParams};
@@ -128,7 +128,13 @@ impl Node for ApplyMap {
         {
             AnyBtf::new(f)
         } else {
-            AnyBtf::new(apply_to_source(map, source(ctx, "btf")?, ctx.memory_budget())?)
+            let src = source(ctx, "btf")?;
+            let needed =
+                Btf::bytes_needed(map.width(), map.height(), src.views().len(), src.lights().len(), src.channels());
+            if needed > ctx.memory_budget() {
+                return Err(over_budget(ctx, "the gathered dense BTF", needed));
+            }
+            AnyBtf::new(apply_to_source(map, src, ctx.memory_budget())?)
         };
         ctx.output("btf", out);
         Ok(())

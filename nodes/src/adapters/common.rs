@@ -163,6 +163,20 @@ pub fn dense_opt<'a>(ctx: &'a meso_engine::Ctx, port: &str) -> Result<Option<Cow
     dense(ctx, port).map(Some)
 }
 
+/// Bytes of `src` as a dense f32 BTF.
+pub fn dense_bytes(src: &dyn BtfSource) -> u64 {
+    crate::Btf::bytes_needed(src.width(), src.height(), src.views().len(), src.lights().len(), src.channels())
+}
+
+/// Bytes of the dense copy a node makes of `src` (none for a dense input).
+pub fn copy_bytes(src: &dyn BtfSource) -> u64 {
+    if src.storage() == crate::btf::Storage::Dense {
+        0
+    } else {
+        dense_bytes(src)
+    }
+}
+
 /// `src` densified within the context's budget, or the one-line refusal.
 pub fn densify_within(ctx: &meso_engine::Ctx, src: &dyn BtfSource, what: &str) -> Result<crate::Btf, NodeError> {
     let needed =

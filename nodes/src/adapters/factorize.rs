@@ -1,8 +1,7 @@
 //! Nodes `Decorrelate` (colour transform with energy per channel) and
 //! `Factorize` (compression, with error against cost as metrics).
 
-use super::common::{dense, over_budget, source, BTF_TYPES};
-use crate::btf::Storage;
+use super::common::{copy_bytes, dense, dense_bytes, over_budget, source, BTF_TYPES};
 use crate::decorrelate::{decorrelate, fit_transform, ColourModel, Transformed};
 use crate::factorize::stream::{factorize_stream, StreamParams};
 use crate::factorize::{
@@ -41,6 +40,12 @@ impl Node for Decorrelate {
     type Params = DecorrelateParams;
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        // the output, and a dense copy of a non-dense input
+        let src = source(ctx, "btf")?;
+        let needed = dense_bytes(src).saturating_add(copy_bytes(src));
+        if needed > ctx.memory_budget() {
+            return Err(over_budget(ctx, "the decorrelated BTF", needed));
+        }
         let d = decorrelate(dense(ctx, "btf")?.as_ref(), p.model)?;
         let total: f64 = d.energy.iter().sum::<f64>().max(f64::MIN_POSITIVE);
         let mut m = Metrics::new();
@@ -130,9 +135,8 @@ impl Node for Factorize {
 /// Bytes the in-core path needs beyond the input: the decorrelated copy and
 /// one channel matrix (plus the dense copy itself for a non-dense input).
 fn in_core_bytes(src: &dyn BtfSource) -> u64 {
-    let dense = Btf::bytes_needed(src.width(), src.height(), src.views().len(), src.lights().len(), src.channels());
-    let copy = if src.storage() == Storage::Dense { 0 } else { dense };
-    copy.saturating_add(dense).saturating_add(dense / src.channels().max(1) as u64)
+    let dense = dense_bytes(src);
+    copy_bytes(src).saturating_add(dense).saturating_add(dense / src.channels().max(1) as u64)
 }
 
 /// Bytes of the factors path: the spatial factor and per channel two
@@ -177,12 +181,12 @@ fn factorize_any<'a>(
     };
     // a chunk of an eighth of the budget: the read buffer holds every
     // channel of it, the factors and the randomized basis come on top
-    let dense_bytes = in_core / 2;
+    let dense = dense_bytes(src);
     let factors = ((src.texel_count() + src.angular_count()) * (rank + oversample) * 4 * 3) as u64;
     if factors >= budget / 2 {
         return Err(over_budget(ctx, "the streamed factorization's factors", factors * 2));
     }
-    let memory_fraction = ((budget / 2 - factors) as f64 / 4.0 / dense_bytes.max(1) as f64).min(0.25);
+    let memory_fraction = ((budget / 2 - factors) as f64 / 4.0 / dense.max(1) as f64).min(0.25);
     let transform = fit_transform(src, p.colour)?;
     let view = Transformed { inner: src, transform: &transform };
     let sp = StreamParams { rank, oversample, power_iters, chunk_rows: 0, memory_fraction, seed: p.seed };

@@ -5,7 +5,7 @@
 //! through that decode).
 
 use super::analogy::NoParams;
-use super::common::{dense, dense_opt, densify_within, over_budget, source, BTF_TYPES};
+use super::common::{copy_bytes, dense, dense_bytes, dense_opt, densify_within, over_budget, source, BTF_TYPES};
 use super::factorize::pca;
 use crate::align::decode_fit::{factorize_through_frames, DecodeFitParams};
 use crate::align::{
@@ -77,11 +77,7 @@ impl Node for Align {
         let src = source(ctx, "btf")?;
         let (lv, ll) = (local_sampling(src.views()).len(), local_sampling(src.lights()).len());
         let aligned_bytes = Btf::bytes_needed(src.width(), src.height(), lv, ll, src.channels());
-        let input_bytes = if src.storage() == crate::btf::Storage::Dense {
-            0
-        } else {
-            Btf::bytes_needed(src.width(), src.height(), src.views().len(), src.lights().len(), src.channels())
-        };
+        let input_bytes = copy_bytes(src);
         if aligned_bytes.saturating_add(input_bytes) > ctx.memory_budget() {
             return Err(over_budget(ctx, "the input and the aligned BTF", aligned_bytes.saturating_add(input_bytes)));
         }
@@ -202,8 +198,7 @@ impl Node for FactorizeAligned {
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
         let src = source(ctx, "btf")?;
-        let measured =
-            Btf::bytes_needed(src.width(), src.height(), src.views().len(), src.lights().len(), src.channels());
+        let measured = dense_bytes(src);
         let (lv, ll) = (local_sampling(src.views()).len(), local_sampling(src.lights()).len());
         let aligned = Btf::bytes_needed(src.width(), src.height(), lv, ll, src.channels());
         // the measured BTF, its decorrelated copy and residual, the aligned residual

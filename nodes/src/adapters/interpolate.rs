@@ -128,6 +128,20 @@ impl Node for Interpolate {
             }
         };
         let budget = ctx.memory_budget();
+        if let Some(first) = materials.first() {
+            let (w, h) = match p.mode {
+                Mode::Naive => (first.width(), first.height()),
+                Mode::Aligned => ctx
+                    .values("maps")
+                    .first()
+                    .and_then(|v| v.as_any().downcast_ref::<CoordMap>())
+                    .map_or((first.width(), first.height()), |m| (m.width(), m.height())),
+            };
+            let needed = crate::Btf::bytes_needed(w, h, first.views().len(), first.lights().len(), first.channels());
+            if needed > budget {
+                return Err(super::common::over_budget(ctx, "the blended dense BTF", needed));
+            }
+        }
         let btf = match p.mode {
             Mode::Naive => {
                 let inputs: Vec<_> = materials.iter().zip(&kept).map(|(m, c)| (*m, c.weight)).collect();
@@ -197,6 +211,14 @@ impl Node for MaterialDbNode {
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
         let materials: Vec<&dyn BtfSource> = ctx.values("btfs").iter().map(reflectance).collect::<Result<_, _>>()?;
+        // the build holds each material's texel rows as a dense matrix
+        let needed = materials
+            .iter()
+            .map(|m| (m.texel_count() * m.channels() * m.angular_count()) as u64 * 4)
+            .fold(0u64, u64::saturating_add);
+        if needed > ctx.memory_budget() {
+            return Err(super::common::over_budget(ctx, "the materials' texel rows", needed));
+        }
         let (db, r) = MaterialDb::build_with_report(&materials, p)?;
         let mut m = Metrics::new();
         m.set("shared_bytes", r.shared_bytes as f64)

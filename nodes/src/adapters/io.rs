@@ -295,4 +295,39 @@ mod tests {
             assert!(worst < 4e-3, "{model:?}: worst relative difference {worst}");
         }
     }
+
+    /// An analogy edit of a factorized BTF stays factorized; written as DFMF
+    /// and loaded back it decodes as the in-memory edit does (to half
+    /// precision for a `Factorized`, exactly for a `Dfmf`).
+    #[test]
+    fn an_edited_factorization_round_trips_through_dfmf() {
+        use crate::analogy::{apply_to_dfmf, apply_to_factorized, CoordMap};
+        let b = crate::factorize::tests::synthetic(6, 5, 3, 9);
+        let d = decorrelate(&b, ColourModel::Pca).unwrap();
+        let params =
+            FactorizeParams { method: Method::Global { rank: Rank::Fixed(4) }, solver: Default::default(), seed: 0 };
+        let f = factorize(&d, &params).unwrap();
+        // a 4 x 3 target whose texels come from scattered source texels
+        let coords: Vec<u32> = (0..12).flat_map(|j| [((j * 5) % 6) as u32, ((j * 7) % 5) as u32]).collect();
+        let map = CoordMap::new(4, 3, 6, 5, coords);
+        let edited = apply_to_factorized(&map, &f).unwrap().unwrap();
+        assert_eq!((edited.width, edited.height), (4, 3));
+        let back = read_dfmf_bytes(&encode_dfmf(&dfmf_parts(&edited).unwrap()).unwrap()).unwrap();
+        let (m, row) = (edited.angular(), 3 * edited.angular());
+        let (mut a, mut c) = (vec![0f32; 12 * row], vec![0f32; 12 * row]);
+        edited.read_texels(0, 12, &mut a).unwrap();
+        back.read_texels(0, 12, &mut c).unwrap();
+        for (i, (x, y)) in a.iter().zip(&c).enumerate() {
+            assert!((x - y).abs() < 4e-3 * (1.0 + x.abs()), "value {i} (texel {}): {x} vs {y}", i / row);
+        }
+        // and the edit is the gather: texel j of the edit is texel src(j) of the original
+        let mut orig = vec![0f32; row];
+        f.read_texels(map.source_index(7), 1, &mut orig).unwrap();
+        assert!(orig.iter().zip(&a[7 * row..8 * row]).all(|(x, y)| (x - y).abs() < 1e-5 * (1.0 + x.abs())), "{m}");
+        // a Dfmf edit round-trips bit for bit
+        let orig = read_dfmf_bytes(&encode_dfmf(&dfmf_parts(&f).unwrap()).unwrap()).unwrap();
+        let dedit = apply_to_dfmf(&map, &orig).unwrap();
+        let again = read_dfmf_bytes(&encode_dfmf(dedit.parts()).unwrap()).unwrap();
+        assert_eq!(again, dedit);
+    }
 }

@@ -95,6 +95,8 @@ pub(crate) struct Outcome {
     pub metrics: BTreeMap<String, BTreeMap<String, f64>>,
     pub errors: BTreeMap<String, String>,
     pub files: BTreeMap<String, Vec<f32>>,
+    /// Every metric as reported.
+    pub raw: BTreeMap<String, BTreeMap<String, f64>>,
 }
 
 fn registry() -> Registry {
@@ -119,12 +121,13 @@ fn decode_file(path: &Path) -> Vec<f32> {
 
 /// Runs `body` (recipe nodes reading the material as `"src"`) once.
 pub(crate) fn run_once(dir: &Path, body: &str, held: Held, threads: usize, cache: &Path, tag: &str) -> Outcome {
-    let text = format!("Recipe(version: 2, nodes: {{ \"src\": {}, {body} }}, outputs: [])", held.loader());
+    let text = format!("Recipe(version: 2, nodes: {{ \"src\": {}, {body} }}, outputs: [\"src\"])", held.loader());
     let engine = Engine::new(registry()).with_disk_cache(cache, 1 << 32).unwrap();
     let path = dir.join(format!("{tag}.ron"));
     std::fs::write(&path, &text).unwrap();
     let g = engine.load(&path).unwrap_or_else(|e| panic!("{e}\n{text}"));
-    let out = dir.join(format!("out-{tag}"));
+    // cold and warm runs share the output directory (a warm run finds the files in place)
+    let out = dir.join(format!("out-{}", tag.rsplit_once('-').map_or(tag, |t| t.0)));
     let mut opts = RunOptions::new(&out);
     opts.threads = Some(threads);
     opts.targets = g.nodes.iter().map(|n| n.name.clone()).collect();
@@ -133,15 +136,23 @@ pub(crate) fn run_once(dir: &Path, body: &str, held: Held, threads: usize, cache
         opts.memory_budget = std::fs::metadata(dir.join("d.btf")).unwrap().len();
     }
     let r = engine.run(&g, &opts).unwrap();
-    let mut o =
-        Outcome { status: BTreeMap::new(), metrics: BTreeMap::new(), errors: BTreeMap::new(), files: BTreeMap::new() };
+    let mut o = Outcome {
+        status: BTreeMap::new(),
+        metrics: BTreeMap::new(),
+        errors: BTreeMap::new(),
+        files: BTreeMap::new(),
+        raw: BTreeMap::new(),
+    };
     for n in &r.nodes {
         o.status.insert(n.name.clone(), n.status);
         if let Some(e) = &n.error {
             o.errors.insert(n.name.clone(), e.clone());
         }
         if let Some(m) = &n.metrics {
-            let exact = m.iter().filter(|(k, _)| !Metrics::is_timing(k) && *k != "path");
+            o.raw.insert(n.name.clone(), m.clone());
+            // what a representation is free to differ in: the path taken, the container written
+            let exact =
+                m.iter().filter(|(k, _)| !Metrics::is_timing(k) && !["path", "bytes", "dfmf"].contains(&k.as_str()));
             o.metrics.insert(n.name.clone(), exact.map(|(k, v)| (k.clone(), *v)).collect());
         }
     }
@@ -247,6 +258,13 @@ fn factorize_agrees_on_every_strategy_including_streamed() {
         "save": SaveBtf(btf: "fit.factorized", path: "fit.btf")"#;
     let d = differing_strategies(12, 10, body, &[ALL, &[Held::FileSmallBudget]].concat(), 2e-3);
     assert!(d.is_empty(), "{d:#?}");
+    // and each took the path its input calls for
+    let dir = tempfile::tempdir().unwrap();
+    write_material(dir.path(), 12, 10);
+    for (held, path) in [(Held::Dense, 0.0), (Held::Factorized, 1.0), (Held::File, 0.0), (Held::FileSmallBudget, 2.0)] {
+        let o = run_once(dir.path(), body, held, 2, &dir.path().join(format!("c{held:?}")), &format!("{held:?}"));
+        assert_eq!((o.raw["fit"]["path"], o.raw["pca"]["path"]), (path, path), "{held:?}");
+    }
 }
 
 #[test]
@@ -265,9 +283,7 @@ fn apply_map_and_render_agree_on_every_strategy() {
 
 #[test]
 fn height_and_align_agree_on_every_strategy() {
-    let body = r#""h": Height(btf: "src"), "a": Align(btf: "src"),
-        "f": BtfFeatures(btf: "src", method: Frontal(components: 64)),
-        "fe": SaveImage(image: "f", path: "f.exr")"#;
+    let body = r#""h": Height(btf: "src"), "a": Align(btf: "src")"#;
     let d = differing_strategies(10, 8, body, ALL, 1e-4);
     assert!(d.is_empty(), "{d:#?}");
 }
@@ -316,4 +332,34 @@ fn every_node_under_a_small_budget_streams_or_refuses_in_one_line() {
     );
     assert!(o.errors.contains_key("blocks") && o.errors.contains_key("h"), "{:?}", o.errors);
     assert_eq!(o.files["copy.btf"], material(16, 12).1.into_data());
+}
+
+/// `BtfFeatures` on the factors gives the dense path's PCA scores up to
+/// the sign of each component.
+#[test]
+fn features_on_the_factors_equal_the_dense_scores_up_to_sign() {
+    use crate::analogy::{btf_features, btf_features_factors, BtfFeatureMethod};
+    let b = crate::factorize::tests::synthetic(10, 9, 3, 4);
+    let d = crate::decorrelate::decorrelate(&b, crate::decorrelate::ColourModel::Pca).unwrap();
+    let params = crate::factorize::FactorizeParams {
+        method: crate::factorize::Method::Global { rank: crate::factorize::Rank::Fixed(5) },
+        solver: crate::linalg::Solver::Exact,
+        seed: 0,
+    };
+    let f = crate::factorize::factorize(&d, &params).unwrap();
+    let dense = crate::btf::densify(&f, 1 << 28).unwrap();
+    for method in [BtfFeatureMethod::Pca { components: 4 }, BtfFeatureMethod::Frontal { components: 3 }] {
+        let fast = btf_features_factors(&f, &method, 1 << 30).unwrap().unwrap();
+        let slow = btf_features(&dense, &method, 0).unwrap();
+        assert_eq!((fast.width(), fast.height(), fast.channels()), (slow.width(), slow.height(), slow.channels()));
+        let (n, k) = (90, fast.channels());
+        for t in 0..k {
+            let col = |img: &Image| (0..n).map(|j| img.data()[j * k + t]).collect::<Vec<f32>>();
+            let (a, b) = (col(&fast), col(&slow));
+            let peak = b.iter().fold(0f32, |p, x| p.max(x.abs()));
+            let same = a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 2e-3 * peak);
+            let flipped = a.iter().zip(&b).all(|(x, y)| (x + y).abs() <= 2e-3 * peak);
+            assert!(same || flipped, "{method:?} component {t}: {:?} vs {:?}", &a[..4], &b[..4]);
+        }
+    }
 }

@@ -229,3 +229,45 @@ pub fn source_squares(original: &dyn BtfSource, f: &Factorized) -> Result<(Vec<f
     }
     Ok((sq, peak as f64))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::decorrelate::decorrelate;
+    use crate::factorize::{factorize, rmse, FactorizeParams, Method, Rank};
+    use crate::formats::{read_dfmf_bytes, write_dfmf};
+    use crate::linalg::Solver;
+
+    fn exact(rank: usize) -> FactorizeParams {
+        FactorizeParams { method: Method::Global { rank: Rank::Fixed(rank) }, solver: Solver::Exact, seed: 1 }
+    }
+
+    /// The factors path is the exact truncated SVD of the decoded BTF: the
+    /// same error as the in-core exact SVD of a dense copy, in every linear
+    /// colour model, for a `Factorized` and for a `Dfmf` (with the cosine flag).
+    #[test]
+    fn refactoring_on_the_factors_equals_the_in_core_fit_of_the_decode() {
+        let b = crate::factorize::tests::synthetic(9, 8, 3, 5);
+        let f0 = factorize(&decorrelate(&b, ColourModel::Yuv).unwrap(), &exact(7)).unwrap();
+        let mut parts = crate::adapters::io::dfmf_parts(&f0).unwrap();
+        parts.meta.cosine = true;
+        let mut bytes = Vec::new();
+        write_dfmf(&mut bytes, &parts).unwrap();
+        let d = read_dfmf_bytes(&bytes).unwrap();
+        for (src, name) in [(&f0 as &dyn BtfSource, "factorized"), (&d as &dyn BtfSource, "dfmf")] {
+            let dense = crate::btf::densify(src, 1 << 28).unwrap();
+            for model in [ColourModel::Rgb, ColourModel::Yuv, ColourModel::Pca] {
+                let lr = src.low_rank().unwrap();
+                let fast = refactor_low_rank(src, &lr, model, 3).unwrap();
+                let slow = factorize(&decorrelate(&dense, model).unwrap(), &exact(3)).unwrap();
+                let (ef, rf) = rmse(&dense, &fast);
+                let (es, rs) = rmse(&dense, &slow);
+                assert!(
+                    (ef - es).abs() <= 2e-3 * es && (rf - rs).abs() <= 2e-3 * rs,
+                    "{name} {model:?}: {ef} {rf} vs {es} {rs}"
+                );
+                assert!(fast.method.contains("factors"), "{}", fast.method);
+            }
+        }
+    }
+}

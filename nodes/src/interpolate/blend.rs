@@ -53,21 +53,32 @@ fn blend_rows(
     let mut out = Btf::zeros(w, h, c, views, lights, budget)?;
     let (n, m) = (w * h, out.angular());
     let row = c * m;
-    let mut rows = vec![0f32; n * row];
-    rows.par_chunks_mut(CHUNK * row).enumerate().try_for_each(|(k, part)| {
-        let (j0, len) = (k * CHUNK, part.len() / row);
-        let mut acc = vec![0f64; len * row];
-        let mut src = vec![0usize; len];
-        for &(mat, map, wt) in inputs {
-            src.iter_mut().enumerate().for_each(|(t, s)| *s = map.map_or(j0 + t, |mp| mp.source_index(j0 + t)));
-            mat.accumulate(&src, wt, &mut acc)?;
+    // chunks in parallel, a bounded batch at a time (the result is the only
+    // BTF-sized allocation), written in place in chunk order
+    const BATCH: usize = 64;
+    let chunks = n.div_ceil(CHUNK);
+    for b0 in (0..chunks).step_by(BATCH) {
+        let parts: Vec<Vec<f32>> = (b0..(b0 + BATCH).min(chunks))
+            .into_par_iter()
+            .map(|k| {
+                let (j0, len) = (k * CHUNK, CHUNK.min(n - k * CHUNK));
+                let mut acc = vec![0f64; len * row];
+                let mut src = vec![0usize; len];
+                for &(mat, map, wt) in inputs {
+                    src.iter_mut().enumerate().for_each(|(t, s)| *s = map.map_or(j0 + t, |mp| mp.source_index(j0 + t)));
+                    mat.accumulate(&src, wt, &mut acc)?;
+                }
+                Ok(acc.iter().map(|a| *a as f32).collect())
+            })
+            .collect::<Result<_, crate::BtfError>>()?;
+        for (i, part) in parts.iter().enumerate() {
+            let j0 = (b0 + i) * CHUNK;
+            for (t, r) in part.chunks_exact(row).enumerate() {
+                for ch in 0..c {
+                    out.reflectance_mut(ch, j0 + t).copy_from_slice(&r[ch * m..(ch + 1) * m]);
+                }
+            }
         }
-        part.iter_mut().zip(&acc).for_each(|(d, a)| *d = *a as f32);
-        Ok::<(), crate::BtfError>(())
-    })?;
-    for ch in 0..c {
-        let dst = out.channel_mut(ch);
-        dst.par_chunks_mut(m).enumerate().for_each(|(j, d)| d.copy_from_slice(&rows[j * row + ch * m..][..m]));
     }
     out.check_finite()?;
     Ok(out)
