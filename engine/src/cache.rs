@@ -403,7 +403,10 @@ impl DiskCache {
         let checksum: [u8; 32] = rest[at + 40..at + 72].try_into().unwrap();
         let offset = 20 + tlen + 72;
         if file_len.checked_sub(offset) != Some(len) {
-            return Err(bad(format!("truncated or padded: {file_len} bytes, its header says {}", offset.saturating_add(len))));
+            return Err(bad(format!(
+                "truncated or padded: {file_len} bytes, its header says {}",
+                offset.saturating_add(len)
+            )));
         }
         Ok((f, ObjectHeader { offset, len, checksum }))
     }
@@ -428,7 +431,13 @@ impl DiskCache {
         })
     }
 
-    fn load_inner(&self, out: &Output, registry: &Registry, budget: u64, file_backed: bool) -> Result<Value, LoadError> {
+    fn load_inner(
+        &self,
+        out: &Output,
+        registry: &Registry,
+        budget: u64,
+        file_backed: bool,
+    ) -> Result<Value, LoadError> {
         let corrupt = |m: String| LoadError::Corrupt(m);
         let (mut f, h) = self.open_object(&out.hash, &out.ty).map_err(|e| corrupt(e.to_string()))?;
         let covered = h.checksum == [0u8; 32];
@@ -545,7 +554,12 @@ impl DiskCache {
 
     /// Writes the node entry of `key`: its outputs (port, type, object hash,
     /// payload length) and written files. Outputs must be stored already.
-    pub fn store_node(&self, key: &Hash, outputs: &[(&str, &str, Hash, u64)], files: &[(PathBuf, Hash)]) -> Result<(), CacheError> {
+    pub fn store_node(
+        &self,
+        key: &Hash,
+        outputs: &[(&str, &str, Hash, u64)],
+        files: &[(PathBuf, Hash)],
+    ) -> Result<(), CacheError> {
         let mut body = Vec::new();
         let mut w = Writer::new(&mut body);
         w.bytes(key.as_bytes());

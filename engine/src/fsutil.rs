@@ -34,20 +34,21 @@ pub(crate) fn unique() -> u64 {
 /// open does not block on a FIFO).
 pub fn open_regular(path: &Path) -> std::io::Result<std::fs::File> {
     use std::os::unix::fs::OpenOptionsExt;
-    let f = std::fs::File::options()
-        .read(true)
-        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
-        .open(path)
-        .map_err(|e| {
+    let f = std::fs::File::options().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK).open(path).map_err(
+        |e| {
             if e.raw_os_error() == Some(libc::ELOOP) {
                 std::io::Error::new(std::io::ErrorKind::InvalidInput, "is a symbolic link")
             } else {
                 e
             }
-        })?;
+        },
+    )?;
     let md = f.metadata()?;
     if !md.is_file() {
-        return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("is not a regular file ({})", kind(&md))));
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("is not a regular file ({})", kind(&md)),
+        ));
     }
     Ok(f)
 }
@@ -59,7 +60,10 @@ pub fn open_input(path: &Path) -> std::io::Result<std::fs::File> {
     let f = std::fs::File::options().read(true).custom_flags(libc::O_NONBLOCK).open(path)?;
     let md = f.metadata()?;
     if !md.is_file() {
-        return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("is not a regular file ({})", kind(&md))));
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("is not a regular file ({})", kind(&md)),
+        ));
     }
     Ok(f)
 }

@@ -297,7 +297,8 @@ impl Engine {
             .files
             .iter()
             .map(|(fi, path)| {
-                self.file_hash(path).map_err(|e| format!("cannot read input file {} ({}): {e}", path.display(), fi.field))
+                self.file_hash(path)
+                    .map_err(|e| format!("cannot read input file {} ({}): {e}", path.display(), fi.field))
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(node_key(graph, n, inputs, &files))

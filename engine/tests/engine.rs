@@ -1171,7 +1171,11 @@ fn nodes_run_in_parallel_only_while_their_memory_estimates_fit_the_budget() {
         assert!(!r.failed(), "{:?}", r.nodes);
         max.push(HEAVY_MAX.load(SeqCst));
     }
-    assert_eq!(max, [1, 2], "two 600-byte nodes under a 1000-byte budget run one at a time; two 400-byte ones together");
+    assert_eq!(
+        max,
+        [1, 2],
+        "two 600-byte nodes under a 1000-byte budget run one at a time; two 400-byte ones together"
+    );
 }
 
 #[test]
