@@ -415,9 +415,9 @@ impl DiskCache {
     /// and a file decoder registered for its type, the value is opened for
     /// positioned reads instead of decoded into memory; a stream decoder
     /// decodes into memory from the file without a copy of the payload.
-    /// Either way the payload is checked first, in bounded chunks. A
-    /// buffered decode is refused before reading when the payload exceeds
-    /// `budget` (stream decoders check their own allocations). A failing
+    /// Either way the payload is checked first, in bounded chunks. A decode
+    /// into memory is refused before reading when the payload exceeds
+    /// `budget`. A failing
     /// object is removed; the error says why.
     pub fn load(&self, out: &Output, registry: &Registry, budget: u64, file_backed: bool) -> Result<Value, LoadError> {
         let opath = self.object_path(&out.hash);
@@ -441,8 +441,14 @@ impl DiskCache {
         let corrupt = |m: String| LoadError::Corrupt(m);
         let (mut f, h) = self.open_object(&out.hash, &out.ty).map_err(|e| corrupt(e.to_string()))?;
         let covered = h.checksum == [0u8; 32];
-        let file_decoder = registry.file_decoder(&out.ty).filter(|_| file_backed).or(registry.stream_decoder(&out.ty));
-        let value = if let Some(dec) = file_decoder {
+        let backed = registry.file_decoder(&out.ty).filter(|_| file_backed);
+        if backed.is_none() && h.len > budget {
+            return Err(LoadError::Refused(format!(
+                "cached {} of {} bytes exceeds the memory budget of {budget} bytes",
+                out.ty, h.len
+            )));
+        }
+        let value = if let Some(dec) = backed.or(registry.stream_decoder(&out.ty)) {
             // One bounded pass over the payload checks it before use.
             let mut content = hash_prefix(&out.ty);
             let mut sum = blake3::Hasher::new();
@@ -463,12 +469,6 @@ impl DiskCache {
             dec(ObjectFile { file: f, offset: h.offset, len: h.len, path }).map_err(|e| corrupt(e.to_string()))?
         } else {
             let dec = registry.decoder(&out.ty).ok_or_else(|| corrupt(format!("no decoder for type {}", out.ty)))?;
-            if h.len > budget {
-                return Err(LoadError::Refused(format!(
-                    "cached {} of {} bytes exceeds the memory budget of {budget} bytes",
-                    out.ty, h.len
-                )));
-            }
             let mut payload = Vec::new();
             payload.try_reserve_exact(h.len as usize).map_err(|e| LoadError::Refused(e.to_string()))?;
             (&mut f).take(h.len).read_to_end(&mut payload).map_err(|e| corrupt(format!("read failed: {e}")))?;

@@ -573,8 +573,12 @@ impl<'a> Shared<'a> {
         let mut to_load = 0u64;
         for b in &gn.inputs {
             for s in &b.sources {
-                if let Some((size, load)) = self.produced(s.node).and_then(|p| p.output(s.port).map(Output::size)) {
-                    sizes.0.entry(b.port.to_string()).or_default().push(size);
+                let Some(p) = self.produced(s.node) else { continue };
+                let Some(o) = p.output(s.port) else { continue };
+                let (size, load) = o.size();
+                sizes.0.entry(b.port.to_string()).or_default().push(size);
+                // A file-backed input holds next to nothing when loaded.
+                if !(gn.params.file_backed(b.port) && self.engine.registry.file_decoder(&o.ty).is_some()) {
                     to_load = to_load.saturating_add(load);
                 }
             }

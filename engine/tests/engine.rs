@@ -1241,3 +1241,20 @@ fn an_input_file_with_unchanged_size_mtime_and_inode_is_not_hashed_again() {
     let r = f.engine().run(&g, &f.opts()).unwrap();
     assert_eq!(r.with_status(Status::Ran), ["ra", "sa", "sum", "stats", "write"]);
 }
+
+#[test]
+fn a_cached_value_larger_than_the_memory_budget_is_refused_before_it_is_read() {
+    let f = Fixture::new();
+    let g = f.load(&f.engine(), "r.ron", CHAIN);
+    f.engine().run(&g, &f.opts()).unwrap();
+    let edited = CHAIN.replace(r#"path: "sum.txt""#, r#"path: "sum2.txt""#);
+    let g = f.load(&f.engine(), "r.ron", &edited);
+    // `sum` is cached as 32 payload bytes; `write` must load it.
+    let r = f.engine().run(&g, &RunOptions { memory_budget: 16, ..f.opts() }).unwrap();
+    let err = r.node("write").unwrap().error.clone().unwrap_or_default();
+    assert!(err.contains("exceeds the memory budget of 16 bytes"), "{err}");
+    assert_eq!(r.status("sum"), Some(Status::Cached), "the value is fine: not recomputed");
+    let r = f.engine().run(&g, &f.opts()).unwrap();
+    assert!(!r.failed());
+    assert_eq!(std::fs::read_to_string(f.path("out/sum2.txt")).unwrap(), "8\n15\n22\n");
+}
