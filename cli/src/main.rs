@@ -483,7 +483,8 @@ fn print_report(report: &RunReport) {
     for n in &report.nodes {
         let _ = writeln!(out, "{:>9} {:>9.3}s  {} ({})", n.status.as_str(), n.seconds, n.name, n.kind);
         if let Some(m) = &n.metrics {
-            let figures: Vec<String> = m.iter().map(|(k, v)| format!("{k}={v}")).collect();
+            let figures: Vec<String> =
+                m.iter().map(|(k, v)| format!("{k}={}", meso_nodes::report::table::readable(*v))).collect();
             let _ = writeln!(out, "{:>21}{}", "", figures.join(" "));
         }
         for f in &n.files {
@@ -493,11 +494,12 @@ fn print_report(report: &RunReport) {
     let count = |s| report.with_status(s).len();
     let _ = writeln!(
         out,
-        "{} ran, {} cached, {} left out, {} failed in {:.3}s",
+        "{} ran, {} cached, {} left out, {} failed, {} skipped in {:.3}s",
         count(Status::Ran),
         count(Status::Cached),
         count(Status::LeftOut),
-        count(Status::Failed) + count(Status::Skipped),
+        count(Status::Failed),
+        count(Status::Skipped),
         report.seconds
     );
 }

@@ -100,7 +100,7 @@ impl Table {
         cols
     }
 
-    fn cells(&self, timing: bool) -> (Vec<String>, Vec<Vec<String>>) {
+    fn cells(&self, timing: bool, fmt: fn(f64) -> String) -> (Vec<String>, Vec<Vec<String>>) {
         let labels = self.label_columns();
         let metrics = self.metric_columns(timing);
         let header: Vec<String> =
@@ -111,7 +111,7 @@ impl Table {
             .map(|r| {
                 let mut row = vec![r.node.clone()];
                 row.extend(labels.iter().map(|k| r.label(k).unwrap_or("").to_string()));
-                row.extend(metrics.iter().map(|m| r.metrics.get(m).map(|v| number(*v)).unwrap_or_default()));
+                row.extend(metrics.iter().map(|m| r.metrics.get(m).map(|v| fmt(*v)).unwrap_or_default()));
                 row
             })
             .collect();
@@ -120,7 +120,7 @@ impl Table {
 
     /// CSV (RFC 4180 quoting) of the exact or the timing columns.
     pub fn csv(&self, timing: bool) -> String {
-        let (header, rows) = self.cells(timing);
+        let (header, rows) = self.cells(timing, number);
         let mut out = String::new();
         for line in std::iter::once(&header).chain(&rows) {
             let cells: Vec<String> = line.iter().map(|c| csv_cell(c)).collect();
@@ -153,10 +153,12 @@ impl Table {
         s
     }
 
-    /// Aligned text of every column, exact then timing, for terminals and error messages.
+    /// Aligned text of every column, exact then timing, for terminals and
+    /// error messages, with figures at [`readable`] precision (CSV and JSON
+    /// keep every digit).
     pub fn text(&self) -> String {
-        let (mut header, mut rows) = self.cells(false);
-        let (th, trows) = self.cells(true);
+        let (mut header, mut rows) = self.cells(false, readable);
+        let (th, trows) = self.cells(true, readable);
         let skip = 1 + self.label_columns().len();
         header.extend(th.into_iter().skip(skip));
         for (r, t) in rows.iter_mut().zip(trows) {
@@ -184,6 +186,38 @@ pub fn number(v: f64) -> String {
         // Debug is the shortest round-trip form and switches to exponents for tiny and huge values.
         let s = format!("{v:?}");
         s.strip_suffix(".0").map(str::to_string).unwrap_or(s)
+    }
+}
+
+/// A figure for people to read: five significant digits, trailing zeros
+/// dropped, an exponent outside [1e-3, 1e6). `0.00000000000000004512747425075468`
+/// reads `4.5127e-17`, `123.07283474182991` reads `123.07`.
+pub fn readable(v: f64) -> String {
+    if v == 0.0 {
+        return "0".into();
+    }
+    if !v.is_finite() {
+        return number(v);
+    }
+    let a = v.abs();
+    if (1e-3..1e6).contains(&a) {
+        let decimals = (4 - a.log10().floor() as i32).max(0) as usize;
+        let s = format!("{v:.decimals$}");
+        let s = if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s };
+        if s == "-0" {
+            "0".into()
+        } else {
+            s
+        }
+    } else {
+        let s = format!("{v:.4e}");
+        match s.split_once('e') {
+            Some((m, e)) => {
+                let m = if m.contains('.') { m.trim_end_matches('0').trim_end_matches('.') } else { m };
+                format!("{m}e{e}")
+            }
+            None => s,
+        }
     }
 }
 
@@ -248,6 +282,23 @@ mod tests {
         assert_eq!(json[0]["metrics"]["rmse"].as_f64(), Some(0.1 + 0.2));
         assert!(json[0]["metrics"].get("fit_seconds").is_none());
         assert!(t.text().lines().next().unwrap().contains("fit_seconds"));
+    }
+
+    #[test]
+    fn readable_figures_have_five_significant_digits() {
+        assert_eq!(readable(0.00000000000000004512747425075468), "4.5127e-17");
+        assert_eq!(readable(123.07283474182991), "123.07");
+        assert_eq!(readable(0.0125), "0.0125");
+        assert_eq!(readable(6561.0), "6561");
+        assert_eq!(readable(-0.000123456), "-1.2346e-4");
+        assert_eq!(readable(2.5e7), "2.5e7");
+        assert_eq!(readable(9.999996), "10");
+        assert_eq!(readable(-0.0), "0");
+        assert_eq!(readable(f64::INFINITY), "inf");
+        let t = Table { rows: vec![row("s/f[rank=4]", &[("rmse", 0.1 + 0.2)])] };
+        assert!(t.text().contains("0.3 ") || t.text().trim_end().ends_with("0.3"), "{}", t.text());
+        assert!(!t.text().contains("0.30000000000000004"));
+        assert!(t.csv(false).contains("0.30000000000000004"));
     }
 
     #[test]
