@@ -326,7 +326,7 @@ fn every_node_under_a_small_budget_streams_or_refuses_in_one_line() {
     }
     // the streaming paths ran
     assert!(
-        o.errors.get("fit").is_none() && o.errors.get("r").is_none() && o.errors.get("save").is_none(),
+        !o.errors.contains_key("fit") && !o.errors.contains_key("r") && !o.errors.contains_key("save"),
         "{:?}",
         o.errors
     );

@@ -99,6 +99,9 @@ impl Product {
     }
 }
 
+/// `(left texels x r, s, right rows x r, column means)` of [`centred_svd`].
+pub type CentredSvd = (Mat<f64>, Vec<f64>, Mat<f64>, Vec<f64>);
+
 /// The thin SVD of the column-centred `A C^T`, truncated to `rank`
 /// components above the f32 resolution: `(left texels x r, s, right rows x r,
 /// column means)`. `gram` is `A^T A`.
@@ -107,7 +110,7 @@ pub fn centred_svd(
     gram: MatRef<'_, f64>,
     c: MatRef<'_, f64>,
     rank: usize,
-) -> Result<(Mat<f64>, Vec<f64>, Mat<f64>, Vec<f64>), LinalgError> {
+) -> Result<CentredSvd, LinalgError> {
     let (n, kk, m) = (a.nrows(), a.ncols(), c.nrows());
     let abar: Vec<f64> = (0..kk).map(|i| (0..n).map(|j| a[(j, i)]).sum::<f64>() / n as f64).collect();
     // the centred spatial factor's Gram matrix: A'^T A' = A^T A - n abar abar^T

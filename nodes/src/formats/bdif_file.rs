@@ -206,7 +206,7 @@ impl BdifFile {
             let mut n = 1;
             while t + n < count
                 && self.stored_index[start + t + n] as usize == s0 + n
-                && (s0 + n) % self.chunk_texels != 0
+                && !(s0 + n).is_multiple_of(self.chunk_texels)
             {
                 n += 1;
             }
