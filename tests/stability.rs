@@ -495,8 +495,9 @@ fn run_twice(recipe: &str) -> (tempfile::TempDir, Vec<meso::engine::RunReport>, 
 fn interpolation_endpoints_extrapolation_identical_and_constant_materials() {
     use meso::nodes::analogy::CoordMap;
     use meso::nodes::interpolate::{
-        blend_aligned, blend_naive, resolve_weights, Aligned, InterpolateError, Reflectance, WeightOptions, WeightSpec,
+        blend_aligned, blend_naive, resolve_weights, Aligned, InterpolateError, WeightOptions, WeightSpec,
     };
+    use meso::nodes::BtfSource as Reflectance;
     let budget = 1 << 26;
     let a = btf_of(|c, j, v, l| 0.1 + 0.05 * (c + j % 5 + v * l) as f32);
     let b = btf_of(|c, j, v, l| 0.9 - 0.07 * ((c * 3 + j + v + 2 * l) % 7) as f32);
@@ -556,8 +557,9 @@ fn interpolation_endpoints_extrapolation_identical_and_constant_materials() {
 fn interpolation_of_mismatched_inputs_is_a_clear_error() {
     use meso::nodes::analogy::CoordMap;
     use meso::nodes::interpolate::{
-        blend_aligned, blend_naive, resolve_weights, Aligned, InterpolateError, Reflectance, WeightOptions, WeightSpec,
+        blend_aligned, blend_naive, resolve_weights, Aligned, InterpolateError, WeightOptions, WeightSpec,
     };
+    use meso::nodes::BtfSource as Reflectance;
     let budget = 1 << 26;
     let a = btf_of(|_, j, _, _| j as f32 * 0.01);
     let (views, lights) = samplings();
@@ -596,14 +598,15 @@ fn interpolation_of_mismatched_inputs_is_a_clear_error() {
 /// materials exactly; mismatched materials and absent indices are errors.
 #[test]
 fn material_db_of_identical_constant_and_mismatched_materials() {
-    use meso::nodes::interpolate::{DbParams, InterpolateError, MaterialDb, Reflectance};
+    use meso::nodes::interpolate::{DbParams, InterpolateError, MaterialDb};
+    use meso::nodes::BtfSource as Reflectance;
     let p = DbParams { eigen: 4, clusters: 3, rank: 1, iterations: 4, seed: 2 };
     let a = btf_of(|c, j, v, l| 0.2 + 0.03 * ((c + 2 * j + v * 3 + l) % 9) as f32);
     let k = btf_of(|_, _, _, _| 0.4);
     let z = btf_of(|_, _, _, _| 0.0);
     let texel = |m: &dyn Reflectance, j: usize| {
         let mut out = vec![0f32; m.channels() * m.views().len() * m.lights().len()];
-        m.texel(j, &mut out);
+        m.read_texels(j, 1, &mut out).unwrap();
         out
     };
     for (name, mats) in [("identical", vec![&a, &a]), ("constant", vec![&k, &k]), ("zero and constant", vec![&z, &k])] {
