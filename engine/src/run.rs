@@ -397,7 +397,6 @@ impl Engine {
                 v.as_any().downcast_ref::<Metrics>().map(|m| m.0.clone())
             })
             .collect();
-        drop(shared);
         self.memory.lock().unwrap().trim(opts.memory_budget / 2);
         drop(lock);
         let mut notes = notes.into_inner().unwrap();
