@@ -100,8 +100,8 @@ struct RunArgs {
     targets: Vec<String>,
     #[command(flatten)]
     cache: CacheArgs,
-    /// Threads for the worker pool (default: all cores).
-    #[arg(long)]
+    /// Threads for the worker pool, 1 to 1024 (default: all cores).
+    #[arg(long, value_parser = parse_threads)]
     threads: Option<usize>,
     /// Output directory (default: out/<recipe file stem>).
     #[arg(long)]
@@ -119,12 +119,22 @@ struct RunArgs {
     /// file; any difference fails the run (exit code 1).
     #[arg(long, value_name = "FILE")]
     check: Option<PathBuf>,
-    /// Relative tolerance for --check (default: exact).
-    #[arg(long, default_value_t = 0.0, requires = "check")]
+    /// Relative tolerance for --check, from 0 to 1 (default: exact).
+    #[arg(long, default_value = "0", requires = "check", value_parser = meso_engine::expect::parse_tolerance)]
     check_tolerance: f64,
     /// Write the run's exact metrics to this expectation file (for --check).
     #[arg(long, value_name = "FILE")]
     write_expected: Option<PathBuf>,
+}
+
+/// More worker threads than this is a typo, not a machine.
+const MAX_THREADS: usize = 1024;
+
+fn parse_threads(s: &str) -> Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(n) if (1..=MAX_THREADS).contains(&n) => Ok(n),
+        _ => Err(format!("`{s}` threads: give a whole number from 1 to {MAX_THREADS}")),
+    }
 }
 
 fn parse_size(s: &str) -> Result<u64, String> {
@@ -160,7 +170,7 @@ fn main() -> ExitCode {
         Command::Watch { run, max_rebuilds, debounce_ms } => cmd_watch(&run, max_rebuilds, debounce_ms),
         Command::Check { recipe } => {
             let engine = Engine::new(registry());
-            match engine.load(&recipe) {
+            match engine.load(&recipe).and_then(|g| g.check_outputs(&default_out(&recipe)).map(|()| g)) {
                 Ok(g) => {
                     println!("{}: ok ({} nodes, recipe version {})", recipe.display(), g.nodes.len(), g.source_version);
                     ExitCode::SUCCESS
@@ -172,7 +182,10 @@ fn main() -> ExitCode {
             }
         }
         Command::Graph { recipe, cache, targets } => cmd_graph(&recipe, &cache, &targets),
-        Command::Inspect { file } => match meso_nodes::adapters::describe_file(&file) {
+        Command::Inspect { file } => match meso_engine::fsutil::regular_file_len(&file)
+            .map_err(|e| e.to_string())
+            .and_then(|_| meso_nodes::adapters::describe_file(&file).map_err(|e| e.to_string()))
+        {
             Ok(d) => {
                 println!("{}: {d}", file.display());
                 ExitCode::SUCCESS
@@ -209,11 +222,16 @@ fn engine_for(recipe: &Path, cache: &CacheArgs) -> Result<Engine, ExitCode> {
     })
 }
 
+/// `out/<recipe file stem>`, where outputs go without `--out`.
+fn default_out(recipe: &Path) -> PathBuf {
+    let stem = recipe.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "recipe".into());
+    Path::new("out").join(stem)
+}
+
 fn run_options(args: &RunArgs, progress: Arc<dyn Progress>) -> RunOptions {
-    let stem = args.recipe.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "recipe".into());
     RunOptions {
         targets: args.targets.clone(),
-        out_dir: args.out.clone().unwrap_or_else(|| Path::new("out").join(stem)),
+        out_dir: args.out.clone().unwrap_or_else(|| default_out(&args.recipe)),
         threads: args.threads,
         memory_budget: args.memory_budget,
         progress,
@@ -230,14 +248,14 @@ fn cmd_run(args: &RunArgs) -> ExitCode {
         Ok(e) => e,
         Err(code) => return code,
     };
-    let graph = match engine.load(&args.recipe) {
+    let opts = run_options(args, progress_for(args));
+    let graph = match engine.load(&args.recipe).and_then(|g| g.check_outputs(&opts.out_dir).map(|()| g)) {
         Ok(g) => g,
         Err(e) => {
             print_recipe_errors(&e);
             return ExitCode::from(2);
         }
     };
-    let opts = run_options(args, progress_for(args));
     match engine.run(&graph, &opts) {
         Ok(report) => {
             if args.json {
@@ -276,9 +294,9 @@ fn expectations(args: &RunArgs, report: &RunReport) -> bool {
         }
     }
     if let Some(path) = &args.check {
-        let expected = match std::fs::read_to_string(path) {
+        let expected = match meso_engine::fsutil::read_text_bounded(path, 256 << 20) {
             Ok(text) => expect::from_json(&text).map_err(|e| format!("{}: {e}", path.display())),
-            Err(e) => Err(format!("cannot read {}: {e}", path.display())),
+            Err(e) => Err(e),
         };
         match expected {
             Ok(expected) => {
@@ -371,7 +389,7 @@ fn cmd_graph(recipe: &Path, cache: &CacheArgs, targets: &[String]) -> ExitCode {
         Ok(e) => e,
         Err(code) => return code,
     };
-    let graph = match engine.load(recipe) {
+    let graph = match engine.load(recipe).and_then(|g| g.check_outputs(&default_out(recipe)).map(|()| g)) {
         Ok(g) => g,
         Err(e) => {
             print_recipe_errors(&e);
@@ -543,6 +561,10 @@ fn print_recipe_errors(errs: &RecipeErrors) {
     let handler = miette::GraphicalReportHandler::new_themed(theme);
     let name = errs.file.display().to_string();
     for e in &errs.errors {
+        if !quotable(&errs.source, e.span.start) {
+            eprintln!("error: {name}:{e}");
+            continue;
+        }
         let label = match &e.node {
             Some(n) => format!("in node `{n}`"),
             None => "here".to_string(),
@@ -565,6 +587,19 @@ fn print_recipe_errors(errs: &RecipeErrors) {
         eprintln!("{out}");
     }
     eprintln!("{} error(s) in {name}", errs.errors.len());
+}
+
+/// Whether the recipe line at `offset` is short enough to quote under the
+/// message (a generated recipe may hold a 50 MB line); a long source is not
+/// copied into every report either.
+fn quotable(src: &str, offset: usize) -> bool {
+    const MAX_LINE: usize = 400;
+    const MAX_SOURCE: usize = 4 << 20;
+    let offset = offset.min(src.len());
+    let b = src.as_bytes();
+    let start = b[..offset].iter().rposition(|&c| c == b'\n').map_or(0, |i| i + 1);
+    let end = b[offset..].iter().position(|&c| c == b'\n').map_or(b.len(), |i| offset + i);
+    src.len() <= MAX_SOURCE && end - start <= MAX_LINE
 }
 
 /// Progress bars per node, drawn on stderr; hidden when not visible.

@@ -55,6 +55,17 @@ pub fn json_number(x: f64) -> serde_json::Value {
     })
 }
 
+/// A relative tolerance for [`compare`] as given on the command line: a
+/// finite number in [0, 1]. NaN would make every comparison pass.
+pub fn parse_tolerance(s: &str) -> Result<f64, String> {
+    let t: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if t.is_finite() && (0.0..=1.0).contains(&t) {
+        Ok(t)
+    } else {
+        Err(format!("a relative tolerance is a finite number from 0 to 1, not {s}"))
+    }
+}
+
 /// Reads what [`to_json`] writes.
 pub fn from_json(text: &str) -> Result<Expected, String> {
     let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("not JSON: {e}"))?;

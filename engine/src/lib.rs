@@ -13,6 +13,7 @@ pub mod data;
 pub mod expect;
 pub mod fsutil;
 pub mod node;
+pub mod outpath;
 mod prune;
 pub mod recipe;
 pub mod registry;
@@ -23,7 +24,7 @@ pub mod watch;
 
 pub use cache::{CacheError, DiskCache, GcReport};
 pub use data::{CodecError, Data, Decoder, Metrics, Value};
-pub use node::{Ctx, FileInput, NoProgress, Node, NodeError, ParamError, Port, Progress};
+pub use node::{Ctx, FileInput, FileOutput, NoProgress, Node, NodeError, ParamError, Port, Progress};
 pub use recipe::{Graph, RecipeError, RecipeErrors};
 pub use registry::{KindInfo, Registry};
 pub use run::{Engine, NodeReport, PlanState, RunError, RunOptions, RunReport, Status};

@@ -98,6 +98,23 @@ pub struct FileInput {
     pub path: PathBuf,
 }
 
+/// A file a node writes, declared at load time so the engine can refuse a
+/// path that leaves the output directory, is written by two nodes, or is a
+/// file the recipe reads.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct FileOutput {
+    /// The parameter field that names the file (for error messages).
+    pub field: String,
+    /// Relative to the output directory, as the node will pass it to [`Ctx::write_file`].
+    pub path: PathBuf,
+}
+
+impl FileOutput {
+    pub fn new(field: &str, path: impl Into<PathBuf>) -> Self {
+        Self { field: field.to_string(), path: path.into() }
+    }
+}
+
 /// A node kind. Implement it on a unit struct and register it with
 /// [`crate::Registry::register`].
 pub trait Node: Send + Sync + 'static {
@@ -122,6 +139,21 @@ pub trait Node: Send + Sync + 'static {
 
     /// Files read by the node.
     fn files(_params: &Self::Params) -> Vec<FileInput> {
+        Vec::new()
+    }
+
+    /// Files that the declared input `file` (found at `resolved`) names in
+    /// turn and the node reads too, e.g. the images of an image-stack
+    /// manifest, resolved like `resolved`. They join the cache key and the
+    /// watch set like declared files; an `Err` is a recipe error at the field.
+    fn file_members(_params: &Self::Params, _file: &FileInput, _resolved: &Path) -> Result<Vec<PathBuf>, String> {
+        Ok(Vec::new())
+    }
+
+    /// Files the node writes under the output directory (every path it will
+    /// give [`Ctx::write_file`]). Checked at load time: relative, without
+    /// `..`, not written by another node, not read by the recipe.
+    fn output_files(_params: &Self::Params) -> Vec<FileOutput> {
         Vec::new()
     }
 
@@ -243,17 +275,20 @@ impl Ctx {
         self.base_dir.join(p)
     }
 
-    /// Where an output file named in the recipe goes (under the output directory).
-    pub fn output_path(&self, p: &Path) -> PathBuf {
-        self.out_dir.join(p)
+    /// Where an output file named in the recipe goes (under the output
+    /// directory); an error for an absolute path or one that climbs out with `..`.
+    pub fn output_path(&self, p: &Path) -> Result<PathBuf, NodeError> {
+        let rel = crate::outpath::relative(p).map_err(|e| NodeError::new(format!("output path {e}")))?;
+        Ok(self.out_dir.join(rel))
     }
 
     /// Writes an output file atomically (temporary file in the same directory,
     /// then rename), so a reader never sees it half-written, and records it in
-    /// the run report. `p` is relative to the output directory.
+    /// the run report. `p` is relative to the output directory; it may not
+    /// leave it, and no directory on the way may be a symbolic link.
     pub fn write_file(&mut self, p: &Path, bytes: &[u8]) -> Result<PathBuf, NodeError> {
-        let path = self.output_path(p);
-        crate::fsutil::write_atomic(&path, bytes)
+        let path = self.output_path(p)?;
+        crate::outpath::write_under(&self.out_dir, p, bytes)
             .map_err(|e| NodeError::new(format!("cannot write {}: {e}", path.display())))?;
         self.written.push(path.clone());
         Ok(path)

@@ -5,7 +5,7 @@
 
 use crate::canon::{self, CanonError};
 use crate::data::{Decoder, Metrics};
-use crate::node::{Ctx, FileInput, Node, NodeError, ParamError, Port};
+use crate::node::{Ctx, FileInput, FileOutput, Node, NodeError, ParamError, Port};
 use crate::spanned::{self, SpanError, Sv};
 use serde::de::{self, Visitor};
 use std::collections::BTreeMap;
@@ -108,6 +108,8 @@ pub(crate) trait ErasedParams: Send + Sync + Debug {
     fn canonical(&self) -> Result<Vec<u8>, CanonError>;
     fn check(&self) -> Result<(), ParamError>;
     fn files(&self) -> Vec<FileInput>;
+    fn output_files(&self) -> Vec<FileOutput>;
+    fn file_members(&self, file: &FileInput, resolved: &std::path::Path) -> Result<Vec<std::path::PathBuf>, String>;
     fn unused_inputs(&self, port: &str, bound: usize) -> Result<Vec<usize>, String>;
     fn run(&self, ctx: &mut Ctx) -> Result<(), NodeError>;
 }
@@ -144,6 +146,12 @@ impl<N: Node> ErasedParams for Params<N> {
     }
     fn files(&self) -> Vec<FileInput> {
         N::files(&self.0)
+    }
+    fn output_files(&self) -> Vec<FileOutput> {
+        N::output_files(&self.0)
+    }
+    fn file_members(&self, file: &FileInput, resolved: &std::path::Path) -> Result<Vec<std::path::PathBuf>, String> {
+        N::file_members(&self.0, file, resolved)
     }
     fn unused_inputs(&self, port: &str, bound: usize) -> Result<Vec<usize>, String> {
         N::unused_inputs(&self.0, port, bound)

@@ -339,13 +339,14 @@ impl Parser<'_> {
         self.pos = save;
         if named {
             let mut fields: Vec<Field> = Vec::new();
+            let mut names = std::collections::HashSet::new();
             loop {
                 if self.eat(b')')? {
                     break;
                 }
                 self.skip_ws()?;
                 let (fname, fspan) = self.ident().ok_or_else(|| self.err("expected a field name"))?;
-                if fields.iter().any(|f| f.name == fname) {
+                if !names.insert(fname.clone()) {
                     return Err(SpanError::at(format!("duplicate field `{fname}`"), fspan));
                 }
                 if !self.eat(b':')? {

@@ -29,6 +29,21 @@ use crate::spanned::{Field, Span, Sv, Val};
 /// At most this many points per sweep, so a typo cannot make millions of nodes.
 pub const MAX_POINTS: usize = 10_000;
 
+/// At most this many nodes created by all the sweeps of a recipe (points
+/// times template nodes): what validation and planning cost grows with.
+pub const MAX_INSTANCES: usize = 100_000;
+
+/// At most this many bytes of recipe text (template nodes and values, per
+/// instance) the sweeps of a recipe may stand for once expanded.
+pub const MAX_EXPANDED_BYTES: usize = 64 << 20;
+
+/// At most this many references outside the sweeps may expand to (each
+/// `"sweep/node"` stands for one per point).
+pub const MAX_EXPANDED_REFS: usize = 1_000_000;
+
+/// Longest point label (`k=v,..`) in an instance name.
+pub const MAX_LABEL_CHARS: usize = 1024;
+
 /// A problem found while expanding: node (if any), where, what.
 pub(crate) type SweepError = (Option<String>, Span, String);
 
@@ -60,6 +75,7 @@ pub(crate) fn expand(registry: &Registry, root: &mut Sv) -> Vec<SweepError> {
 
     let mut sweeps = Vec::new();
     let mut expanded: Vec<(Sv, Sv)> = Vec::new();
+    let (mut instances, mut bytes) = (0usize, 0usize);
     for (k, v) in std::mem::take(entries) {
         if !is_sweep(registry, &v) {
             expanded.push((k, v));
@@ -69,7 +85,18 @@ pub(crate) fn expand(registry: &Registry, root: &mut Sv) -> Vec<SweepError> {
             errs.push((None, k.span, "a node name must be a string".into()));
             continue;
         };
-        match parse_sweep(&name, &v) {
+        match parse_sweep(&name, &v).and_then(|s| {
+            let size = expansion_size(&s)?;
+            instances = instances.saturating_add(s.points.len().saturating_mul(s.templates.len()));
+            bytes = bytes.saturating_add(size);
+            if instances > MAX_INSTANCES {
+                Err((Some(name.clone()), k.span, format!("the sweeps create more than {MAX_INSTANCES} nodes")))
+            } else if bytes > MAX_EXPANDED_BYTES {
+                Err((Some(name.clone()), k.span, format!("the sweeps expand to more than {MAX_EXPANDED_BYTES} bytes")))
+            } else {
+                Ok(s)
+            }
+        }) {
             Ok(s) => {
                 for p in 0..s.points.len() {
                     for (t, tspan, tv) in &s.templates {
@@ -85,9 +112,14 @@ pub(crate) fn expand(registry: &Registry, root: &mut Sv) -> Vec<SweepError> {
             Err(e) => errs.push(e),
         }
     }
+    let mut refs = 0usize;
     for (k, v) in expanded.iter_mut() {
         let node = k.as_str().unwrap_or_default().to_string();
-        expand_outside_refs(registry, v, &sweeps, &node, &mut errs);
+        expand_outside_refs(registry, v, &sweeps, &node, &mut refs, &mut errs);
+        if refs > MAX_EXPANDED_REFS {
+            errs.push((Some(node), k.span, format!("references to sweeps expand to more than {MAX_EXPANDED_REFS}")));
+            break;
+        }
     }
     *entries = expanded;
 
@@ -104,6 +136,26 @@ pub(crate) fn expand(registry: &Registry, root: &mut Sv) -> Vec<SweepError> {
         }
     }
     errs
+}
+
+/// Roughly how many bytes the instances of `s` take: template text plus
+/// instance names, per point. An error if one point's label is too long.
+fn expansion_size(s: &Sweep) -> Result<usize, SweepError> {
+    let template: usize = s.templates.iter().map(|(t, _, v)| t.len() + v.span.end.saturating_sub(v.span.start)).sum();
+    let mut total = 0usize;
+    for point in &s.points {
+        let label: usize = point.iter().map(|(k, v)| k.len() + 1 + v.span.end.saturating_sub(v.span.start)).sum();
+        if label > MAX_LABEL_CHARS {
+            let span = point.first().map(|(_, v)| v.span).unwrap_or_default();
+            return Err((
+                Some(s.name.clone()),
+                span,
+                format!("a point's values take more than {MAX_LABEL_CHARS} characters in instance names"),
+            ));
+        }
+        total = total.saturating_add(template.saturating_add(s.templates.len().saturating_mul(label)));
+    }
+    Ok(total)
 }
 
 fn is_sweep(registry: &Registry, v: &Sv) -> bool {
@@ -138,6 +190,7 @@ fn parse_sweep(name: &str, v: &Sv) -> Result<Sweep, SweepError> {
         return Err(err(*tspan, "the sweep's `nodes` is empty"));
     }
     let mut templates = Vec::new();
+    let mut seen = std::collections::HashSet::new();
     for (k, t) in tm {
         let Some(tn) = k.as_str() else { return Err(err(k.span, "a node name must be a string")) };
         if tn.is_empty() || tn.contains(['/', '[', ']', '.']) {
@@ -146,7 +199,7 @@ fn parse_sweep(name: &str, v: &Sv) -> Result<Sweep, SweepError> {
         if t.struct_name().is_some_and(|(n, _)| n == "Sweep") {
             return Err(err(t.span, "sweeps do not nest; use one sweep with a larger grid"));
         }
-        if templates.iter().any(|(n, ..): &(String, Span, Sv)| n == tn) {
+        if !seen.insert(tn) {
             return Err(err(k.span, "a template node of this name is already defined"));
         }
         templates.push((tn.to_string(), k.span, t.clone()));
@@ -340,14 +393,27 @@ fn instances_of(sweeps: &[Sweep], r: &str, whole: bool) -> Option<Vec<String>> {
 }
 
 /// Outside a sweep's template, `"sweep/t"` becomes the list of its instances.
-fn expand_outside_refs(registry: &Registry, node: &mut Sv, sweeps: &[Sweep], name: &str, errs: &mut Vec<SweepError>) {
+fn expand_outside_refs(
+    registry: &Registry,
+    node: &mut Sv,
+    sweeps: &[Sweep],
+    name: &str,
+    refs: &mut usize,
+    errs: &mut Vec<SweepError>,
+) {
     for (port, v) in port_fields(registry, node) {
+        if *refs > MAX_EXPANDED_REFS {
+            return;
+        }
         match &mut v.val {
             Val::List(items) => {
                 let mut list = Vec::new();
                 for it in std::mem::take(items) {
                     match it.as_str().and_then(|r| instances_of(sweeps, r, false)) {
-                        Some(names) => list.extend(names.into_iter().map(|n| Sv::new(Val::Str(n), it.span))),
+                        Some(names) => {
+                            *refs += names.len();
+                            list.extend(names.into_iter().map(|n| Sv::new(Val::Str(n), it.span)))
+                        }
                         None => list.push(it),
                     }
                 }
@@ -355,6 +421,7 @@ fn expand_outside_refs(registry: &Registry, node: &mut Sv, sweeps: &[Sweep], nam
             }
             Val::Str(r) => {
                 let Some(names) = instances_of(sweeps, r, false) else { continue };
+                *refs += names.len();
                 if names.len() == 1 {
                     v.val = Val::Str(names.into_iter().next().expect("one"));
                 } else if port.many {

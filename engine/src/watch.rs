@@ -71,7 +71,7 @@ pub fn watch(
     };
     watch_files(vec![recipe.to_path_buf()], &mut watcher, &mut dirs, &mut files)?;
     loop {
-        let flow = match engine.load(recipe) {
+        let flow = match engine.load(recipe).and_then(|g| g.check_outputs(&opts.out_dir).map(|()| g)) {
             Ok(graph) => {
                 watch_files(graph.watched_files(), &mut watcher, &mut dirs, &mut files)?;
                 match engine.run(&graph, opts) {

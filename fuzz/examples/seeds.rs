@@ -193,6 +193,30 @@ fn main() {
     put(&d, "stack_exr.ron", &manifest(&["c.exr", "c.exr"]));
     put(&d, "stack_mixed_sizes.ron", &manifest(&["c.exr", "d.exr", "a.png", "c.exr"]));
 
+    // EXR headers (the target fixes the magic number): plain, tiled-looking
+    // multi-channel, and one whose data window claims 100000 x 100000
+    let d = seeds.join("exr_header");
+    put(&d, "rgb.exr", &encode_exr(&image(3, 2, 3, 5)).unwrap());
+    put(&d, "gray.exr", &encode_exr(&image(2, 2, 1, 6)).unwrap());
+    put(&d, "named.exr", &encode_exr(&named).unwrap());
+    let mut lie = encode_exr(&image(2, 2, 1, 8)).unwrap();
+    let key = b"dataWindow\0box2i\0";
+    let at = lie.windows(key.len()).position(|k| k == key).unwrap() + key.len() + 4;
+    for (i, v) in [0i32, 0, 99_999, 99_999].iter().enumerate() {
+        lie[at + 4 * i..at + 4 * i + 4].copy_from_slice(&v.to_le_bytes());
+    }
+    put(&d, "window_100000.exr", &lie);
+
+    // cache edits (op, file index, length, payload): swap, truncate, flip, delete
+    let d = seeds.join("cache_dir");
+    put(&d, "swap01", &[3, 0, 1, 1]);
+    put(&d, "swap_nodes", &[3, 0, 1, 2, 3, 1, 1, 3]);
+    put(&d, "truncate", &[1, 2, 1, 128]);
+    put(&d, "flip", &[2, 1, 4, 200, 1, 10, 255]);
+    put(&d, "delete", &[4, 0, 0]);
+    put(&d, "overwrite", &[0, 3, 4, b'M', b'E', b'S', b'O']);
+    put(&d, "none", &[]);
+
     // recipes: the shipped ones and the integration tests' small one
     let d = seeds.join("recipe");
     for entry in std::fs::read_dir(root.join("../graphs")).unwrap() {

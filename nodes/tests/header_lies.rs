@@ -319,12 +319,83 @@ fn archive_cases() {
     assert_err("RGB and gray images", read_angle_archive(mixed.path(), &opts), &["2 x 2 x 1", "2 x 2 x 3"]);
 }
 
+fn putf(b: &mut [u8], at: usize, v: f32) {
+    b[at..at + 4].copy_from_slice(&v.to_le_bytes());
+}
+
+/// Issue 22: direction tables and names out of range, zip entries that share
+/// a name, a single entry that inflates past the budget.
+fn hostile_cases() {
+    let bdif = bdif_bytes();
+    let o = offsets(&bdif, 10);
+    assert!(read_bdif_bytes(&bdif, u64::MAX).is_ok());
+    // the first view's theta, then the first light's theta
+    let (view_theta, light_theta) = (o.view_count + 4, o.first_light_count + 4);
+    for (at, v, case) in [
+        (view_theta, f32::NAN, "NaN view theta"),
+        (view_theta, f32::INFINITY, "Inf view theta"),
+        (view_theta, 100f32.to_radians(), "view theta 100 degrees"),
+        (light_theta, -0.5, "negative light theta"),
+        (light_theta + 4, 1e9, "light phi 1e9"),
+    ] {
+        let mut b = bdif.clone();
+        putf(&mut b, at, v);
+        assert_err(case, read_bdif_bytes(&b, u64::MAX), &["direction table"]);
+        let dfmf = dfmf_bytes();
+        let od = offsets(&dfmf, 10);
+        let mut d = dfmf.clone();
+        putf(&mut d, if at == view_theta { od.view_count + 4 } else { od.first_light_count + 4 + (at - light_theta) }, v);
+        assert_err(case, read_dfmf_bytes(&d), &["direction table"]);
+    }
+    // a light at theta 90 with the cosine flag: cos is about -4e-8 in f32
+    let mut b = bdif.clone();
+    putf(&mut b, light_theta, std::f32::consts::FRAC_PI_2);
+    assert!(read_bdif_bytes(&b, u64::MAX).is_ok(), "theta 90 without the flag is a valid direction");
+    put32(&mut b, o.xml_len - 4, 1);
+    assert_err("theta 90 with the cosine flag", read_bdif_bytes(&b, u64::MAX), &["cosine flag"]);
+
+    // zip entry names whose angles are out of range
+    let png = encode_png(&Image::from_data(2, 2, 3, vec![0.5; 12]), &PngOptions::default()).unwrap();
+    let opts = ArchiveOptions { budget_bytes: 1 << 20, ..ArchiveOptions::default() };
+    let bad = zip_file(&[(ANGLE_NAMES[0], &png), ("tl999 pl999 tv000 pv000.png", &png)]);
+    assert_err("angles 999 in a name", read_angle_archive(bad.path(), &opts), &["out of range"]);
+
+    // two entries with one name and different pixels: the zip reader keys by
+    // name, so one would silently win
+    let other = encode_png(&Image::from_data(2, 2, 3, vec![0.25; 12]), &PngOptions::default()).unwrap();
+    let twin = zip_file(&[(ANGLE_NAMES[0], &png), (ANGLE_NAMES[1], &png), ("tl045 pl000 tv000 pv001.png", &other)]);
+    let mut b = std::fs::read(twin.path()).unwrap();
+    let (from, to) = (b"tl045 pl000 tv000 pv001.png", ANGLE_NAMES[1].as_bytes());
+    while let Some(at) = b.windows(from.len()).position(|w| w == from) {
+        b[at..at + from.len()].copy_from_slice(to);
+    }
+    std::fs::write(twin.path(), &b).unwrap();
+    assert_err("duplicate entry names", read_angle_archive(twin.path(), &opts), &["appears more than once"]);
+
+    // one entry inflating to 256 MiB: the budget's share is the whole budget
+    // (4 MiB), and the reader stops a little after it
+    let bomb = tempfile::NamedTempFile::new().unwrap();
+    {
+        let mut z = zip::ZipWriter::new(bomb.reopen().unwrap());
+        let deflate = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+        z.start_file(ANGLE_NAMES[0], deflate.large_file(false)).unwrap();
+        let block = vec![0u8; 1 << 20];
+        for _ in 0..256 {
+            z.write_all(&block).unwrap();
+        }
+        z.finish().unwrap();
+    }
+    let opts4 = ArchiveOptions { budget_bytes: 4 << 20, ..ArchiveOptions::default() };
+    assert_err("one-entry zip bomb", read_angle_archive(bomb.path(), &opts4), &["longer than"]);
+}
+
 #[test]
 fn header_lies_are_clear_errors_without_allocating_the_claim() {
     let before = peak_rss();
     bonn_cases();
     image_cases();
     archive_cases();
+    hostile_cases();
     if let (Some(b), Some(a)) = (before, peak_rss()) {
         assert!(a - b < RSS_SLACK, "peak resident size grew by {} MiB (from {} MiB)", (a - b) >> 20, b >> 20);
         eprintln!("peak resident size {} MiB -> {} MiB", b >> 20, a >> 20);

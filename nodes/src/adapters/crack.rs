@@ -3,7 +3,7 @@
 
 use crate::crack::{fit, generate, morph, preview, sites_to_ron, CrackParams, CrackPattern, FitParams, MorphParams};
 use crate::Image;
-use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port};
+use meso_engine::{Ctx, FileOutput, Metrics, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -141,6 +141,10 @@ impl Node for SaveSites {
             Some("ron" | "json") => Ok(()),
             _ => Err(ParamError::field("path", "must end in .ron or .json")),
         }
+    }
+
+    fn output_files(p: &Self::Params) -> Vec<FileOutput> {
+        vec![FileOutput::new("path", &p.path)]
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {

@@ -3,7 +3,7 @@
 //! and sweep point (and a rename re-runs them).
 
 use crate::report::{self, Check, EqualErrorSpec, PlotSpec, Row, Table};
-use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port};
+use meso_engine::{Ctx, FileOutput, Metrics, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -72,6 +72,19 @@ impl Node for Report {
             }
         }
         Ok(())
+    }
+
+    fn output_files(p: &ReportParams) -> Vec<FileOutput> {
+        let mut v: Vec<FileOutput> = [".csv", ".json", ".timings.csv", ".timings.json", ".txt"]
+            .iter()
+            .map(|ext| FileOutput::new("table", with_ext(&p.table, ext)))
+            .collect();
+        for pl in &p.plots {
+            v.push(FileOutput::new("plots", with_ext(&pl.file, ".svg")));
+            v.push(FileOutput::new("plots", with_ext(&pl.file, ".png")));
+        }
+        v.extend(p.equal_error.iter().map(|e| FileOutput::new("equal_error", &e.file)));
+        v
     }
 
     fn run(p: &ReportParams, ctx: &mut Ctx) -> Result<(), NodeError> {

@@ -2,7 +2,7 @@
 //! `Factorize` (compression, with error against cost as metrics).
 
 use crate::decorrelate::{decorrelate, ColourModel};
-use crate::factorize::{evaluate, factorize, EvalOptions, FactorizeParams, Method};
+use crate::factorize::{evaluate, factorize, EvalOptions, FactorizeParams, Method, Partition, Rank};
 use crate::linalg::Solver;
 use crate::Btf;
 use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port};
@@ -47,6 +47,9 @@ impl Node for Decorrelate {
     }
 }
 
+/// More ALS or clustering sweeps than this is a typo: they converge in tens.
+const MAX_ITERATIONS: usize = 10_000;
+
 pub struct Factorize;
 
 /// Recipe parameters, e.g. `Factorize(btf: "b", method: Global(rank: Fixed(16)))`.
@@ -78,10 +81,27 @@ impl Node for Factorize {
     type Params = FactorizeNodeParams;
 
     fn check(p: &Self::Params) -> Result<(), ParamError> {
+        let too_many = |what: &str, n: usize| {
+            Err(ParamError::field("method", format!("{what} must be from 1 to {MAX_ITERATIONS}, got {n}")))
+        };
         match &p.method {
+            Method::Global { rank: Rank::Fixed(0) } => Err(ParamError::field("method", "rank must be at least 1")),
             Method::Blocks { rank: 0, .. } => Err(ParamError::field("method", "block rank must be at least 1")),
             Method::Tucker { ranks, .. } if ranks.contains(&0) => {
                 Err(ParamError::field("method", "every Tucker rank must be at least 1"))
+            }
+            Method::Tucker { iterations, .. } if !(1..=MAX_ITERATIONS).contains(iterations) => {
+                too_many("Tucker iterations", *iterations)
+            }
+            Method::Blocks { rows, cols, .. } => {
+                for part in [rows, cols] {
+                    if let Partition::KMeans { iterations, .. } | Partition::LocalPca { iterations, .. } = part {
+                        if !(1..=MAX_ITERATIONS).contains(iterations) {
+                            return too_many("clustering iterations", *iterations);
+                        }
+                    }
+                }
+                Ok(())
             }
             _ => Ok(()),
         }

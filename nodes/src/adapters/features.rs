@@ -19,6 +19,9 @@ use meso_engine::{Ctx, Metrics, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
+/// More refinement sweeps than this is a typo: the fit converges in tens.
+const MAX_FIT_ITERATIONS: usize = 10_000;
+
 pub struct Height;
 
 impl Node for Height {
@@ -187,6 +190,14 @@ impl Node for FactorizeAligned {
         }
         if p.fit.cg_iterations == 0 {
             return Err(ParamError::field("fit", "cg_iterations must be at least 1"));
+        }
+        for (name, n) in [("iterations", p.fit.iterations), ("cg_iterations", p.fit.cg_iterations)] {
+            if n > MAX_FIT_ITERATIONS {
+                return Err(ParamError::field("fit", format!("{name} must be at most {MAX_FIT_ITERATIONS}, got {n}")));
+            }
+        }
+        if p.rank == 0 {
+            return Err(ParamError::field("rank", "must be at least 1"));
         }
         Ok(())
     }

@@ -4,7 +4,7 @@
 //! `meso inspect`.
 
 use crate::Image;
-use meso_engine::{Ctx, FileInput, Metrics, Node, NodeError, ParamError, Port};
+use meso_engine::{Ctx, FileInput, FileOutput, Metrics, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -42,6 +42,8 @@ fn format_of(path: &Path) -> Option<Format> {
 /// Y becomes `gray`; other channels keep their names, sorted.
 pub fn read_image(path: &Path) -> Result<Image, ImageFileError> {
     let err = |reason: String| ImageFileError::Read { path: path.to_path_buf(), reason };
+    let limit = crate::formats::MAX_IMAGE_BYTES;
+    crate::formats::check_image_file(path, limit).map_err(|e| err(e.to_string()))?;
     match format_of(path) {
         Some(Format::Png) => {
             let img = ::image::ImageReader::open(path)
@@ -219,6 +221,9 @@ impl Node for SaveImage {
             None => Err(ParamError::field("path", "must end in .png or .exr")),
         }
     }
+    fn output_files(p: &SaveImageParams) -> Vec<FileOutput> {
+        vec![FileOutput::new("path", &p.path)]
+    }
     fn run(p: &SaveImageParams, ctx: &mut Ctx) -> Result<(), NodeError> {
         let img = ctx.input::<Image>("image")?;
         let bytes = encode_image(img, &p.path)?;
@@ -236,7 +241,10 @@ impl Node for SaveImage {
 /// One paragraph about a data file for `meso inspect`: images (size,
 /// channels, bit depth) and Meso cache entries.
 pub fn describe_file(path: &Path) -> Result<String, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let bytes = crate::formats::read_file_within(path, crate::formats::MAX_IMAGE_FILE_BYTES).map_err(|e| e.to_string())?;
+    if format_of(path).is_some() {
+        crate::formats::check_image_file(path, crate::formats::MAX_IMAGE_BYTES).map_err(|e| e.to_string())?;
+    }
     if let Some(d) = meso_engine::cache::describe_entry(&bytes) {
         return Ok(d);
     }

@@ -8,7 +8,7 @@ use crate::formats::{
     ColorModel, DfmfChannel, DfmfParts, Factors, Scalar,
 };
 use crate::Btf;
-use meso_engine::{Ctx, FileInput, Metrics, Node, NodeError, ParamError, Port};
+use meso_engine::{Ctx, FileInput, FileOutput, Metrics, Node, NodeError, ParamError, Port};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -50,6 +50,14 @@ impl Node for LoadBtf {
 
     fn files(p: &Self::Params) -> Vec<FileInput> {
         vec![FileInput { field: "path".into(), path: p.path.clone() }]
+    }
+
+    /// The images of a stack manifest are read too, so they are in the key.
+    fn file_members(p: &Self::Params, _file: &FileInput, resolved: &Path) -> Result<Vec<PathBuf>, String> {
+        match extension(&p.path).as_str() {
+            "ron" => crate::formats::stack_members(resolved).map_err(|e| e.to_string()),
+            _ => Ok(Vec::new()),
+        }
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
@@ -118,6 +126,10 @@ impl Node for SaveBtf {
         } else {
             Err(ParamError::field("path", "must end in .btf"))
         }
+    }
+
+    fn output_files(p: &Self::Params) -> Vec<FileOutput> {
+        vec![FileOutput::new("path", &p.path)]
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {

@@ -4,6 +4,7 @@
 //! CLI knows; add a line per new adapter.
 
 pub mod analogy;
+pub mod budget;
 pub mod common;
 pub mod crack;
 pub mod experiment;

@@ -1,6 +1,7 @@
 //! Nodes `Render` (a preview of any BTF on a plane or sphere) and
 //! `Compare` (reference | result | magnified difference, with the error).
 
+use super::budget;
 use super::common::{source, BTF_TYPES};
 use crate::render::{compare_images, render, RenderParams};
 use crate::Image;
@@ -18,13 +19,45 @@ impl Node for Render {
     type Params = RenderParams;
 
     fn check(p: &Self::Params) -> Result<(), ParamError> {
-        p.validate().map_err(|e| ParamError::whole(e.to_string()))
+        p.validate().map_err(|e| ParamError::whole(e.to_string()))?;
+        if render_bytes(p).is_none_or(|n| n > MAX_RENDER_BYTES) {
+            return Err(ParamError::whole(format!(
+                "a {} x {} render is larger than any preview ({} at most)",
+                p.width,
+                p.height,
+                budget::bytes(MAX_RENDER_BYTES)
+            )));
+        }
+        Ok(())
     }
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
+        let what = format!("a {} x {} render", p.width, p.height);
+        budget::check(Self::KIND, &what, render_bytes(p), ctx.memory_budget())?;
         let img = render(source(ctx, "btf")?, p)?;
         ctx.output("image", img);
         Ok(())
+    }
+}
+
+/// No preview needs more than this (16 GiB: 32768 x 32768 RGB in f32).
+const MAX_RENDER_BYTES: u64 = 16 << 30;
+
+/// The render's RGB f32 pixels.
+fn render_bytes(p: &crate::render::RenderParams) -> Option<u64> {
+    budget::product(&[p.width as u64, p.height as u64, 3, 4])
+}
+
+/// PSNR in dB of an error `rmse` against `peak`: infinite for identical
+/// images (`rmse` 0), and `None` (the metric is left out) when the
+/// reference is black everywhere (`peak` 0), where no ratio is defined.
+pub fn psnr_db(peak: f64, rmse: f64) -> Option<f64> {
+    if peak <= 0.0 || !peak.is_finite() || !rmse.is_finite() {
+        None
+    } else if rmse == 0.0 {
+        Some(f64::INFINITY)
+    } else {
+        Some(20.0 * (peak / rmse).log10())
     }
 }
 
@@ -44,14 +77,18 @@ fn ten() -> f32 {
 
 impl Node for Compare {
     const KIND: &'static str = "Compare";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str =
         "Side-by-side reference | result | magnified difference of two images, with RMSE and PSNR";
     const INPUTS: &'static [Port] =
         &[Port::new("reference", &["Image"], "the reference"), Port::new("result", &["Image"], "the result")];
     const OUTPUTS: &'static [Port] = &[
         Port::new("image", &["Image"], "the three panels side by side"),
-        Port::new("metrics", &["Metrics"], "rmse, psnr_db (peak = reference maximum)"),
+        Port::new(
+            "metrics",
+            &["Metrics"],
+            "rmse, psnr_db (peak = reference maximum; inf for identical images, absent for a black reference)",
+        ),
     ];
     type Params = CompareParams;
 
@@ -65,13 +102,18 @@ impl Node for Compare {
 
     fn run(p: &Self::Params, ctx: &mut Ctx) -> Result<(), NodeError> {
         let (a, b) = (ctx.input::<Image>("reference")?, ctx.input::<Image>("result")?);
+        let need = budget::product(&[3, a.width() as u64, a.height() as u64, a.channels() as u64, 4]);
+        let what = format!("the {} x {} panels", a.width() as u64 * 3, a.height());
+        budget::check(Self::KIND, &what, need, ctx.memory_budget())?;
         let panels = compare_images(a, b, p.scale)?;
         let mut m = Metrics::new();
         let n = a.data().len().max(1) as f64;
         let se: f64 = a.data().iter().zip(b.data()).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
         let rmse = (se / n).sqrt();
-        let peak = a.range().1.max(f32::MIN_POSITIVE) as f64;
-        m.set("rmse", rmse).set("psnr_db", 20.0 * (peak / rmse.max(1e-30)).log10());
+        m.set("rmse", rmse);
+        if let Some(psnr) = psnr_db(a.range().1 as f64, rmse) {
+            m.set("psnr_db", psnr);
+        }
         ctx.output("image", panels);
         ctx.output("metrics", m);
         Ok(())

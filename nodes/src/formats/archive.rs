@@ -9,7 +9,7 @@
 //! be present exactly once. The BTF's size is checked against the memory
 //! budget before it is allocated.
 
-use super::image_io::{decode_image_bytes_within, encode_exr, encode_png, PngOptions, ReadOptions};
+use super::image_io::{decode_image_bytes_within, encode_exr, encode_png, PngOptions, ReadOptions, MAX_IMAGE_BYTES};
 use super::{FormatError, HdrOrientation};
 use crate::btf::{Btf, Direction, Sampling};
 use crate::image::Image;
@@ -70,6 +70,12 @@ pub(crate) fn parse_name(name: &str) -> Option<Result<Angles, FormatError>> {
         }
         out[i] = f[2..].iter().fold(0, |a, &d| a * 10 + (d - b'0') as u32);
     }
+    if out[0] > 90 || out[2] > 90 || out[1] >= 360 || out[3] >= 360 {
+        return Some(Err(FormatError::invalid(
+            format!("entry {name:?}"),
+            "angles out of range (theta from 0 to 90, phi from 0 to 359 degrees)",
+        )));
+    }
     Some(Ok(out))
 }
 
@@ -116,6 +122,7 @@ impl Source {
                 e.take(cap + 1).read_to_end(&mut b).map_err(|e| FormatError::Zip(e.to_string()))?;
             }
             Source::Files(p) => {
+                super::regular_len(&p[index])?;
                 let f = std::fs::File::open(&p[index]).map_err(|e| FormatError::io(&p[index], e))?;
                 f.take(cap + 1).read_to_end(&mut b).map_err(|e| FormatError::io(&p[index], e))?;
             }
@@ -146,6 +153,12 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
         ![it.view.theta_deg, it.view.phi_deg, it.light.theta_deg, it.light.phi_deg].iter().all(|a| a.is_finite())
     }) {
         return Err(FormatError::invalid(format!("{what}: {}", it.name), "non-finite (NaN or Inf) angle"));
+    }
+    if let Some(it) = items.iter().find(|it| !(valid_direction(&it.view) && valid_direction(&it.light))) {
+        return Err(FormatError::invalid(
+            format!("{what}: {}", it.name),
+            "angle out of range (theta from 0 to 90, phi from -360 to 360 degrees)",
+        ));
     }
     let views = sorted_sampling("archive-views", items.iter().map(|i| i.view).collect());
     let lights = sorted_sampling("archive-lights", items.iter().map(|i| i.light).collect());
@@ -191,8 +204,10 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
     // BTF is allocated (budget checked) before the others are decoded
     let share = opts.budget_bytes / (nv * nl) as u64;
     let first = &items[order[0].1];
+    // no reader decodes more than MAX_IMAGE_BYTES, so reading more is waste
+    let first_cap = share.min(MAX_IMAGE_BYTES) + (1 << 20);
     let first_img =
-        decode_image_bytes_within(&src.bytes(first.index, &first.name, share + (1 << 20))?, &first.name, &read, share)
+        decode_image_bytes_within(&src.bytes(first.index, &first.name, first_cap)?, &first.name, &read, share)
             .map_err(|e| match e {
                 FormatError::ImageTooLarge { needed, .. } => FormatError::Btf(crate::btf::BtfError::OverBudget {
                     needed: needed.saturating_mul((nv * nl) as u64),
@@ -258,6 +273,11 @@ fn assemble(mut src: Source, items: Vec<Item>, what: &str, opts: &ArchiveOptions
     Ok(btf)
 }
 
+/// A measured direction: on or above the horizon, phi within one turn either way.
+fn valid_direction(d: &Direction) -> bool {
+    (0.0..=90.0).contains(&d.theta_deg) && (-360.0..=360.0).contains(&d.phi_deg)
+}
+
 fn named_items(names: &[String], what: &str) -> Result<Vec<Item>, FormatError> {
     let mut items = Vec::new();
     for (index, name) in names.iter().enumerate() {
@@ -275,8 +295,53 @@ fn named_items(names: &[String], what: &str) -> Result<Vec<Item>, FormatError> {
 }
 
 fn open_zip(path: &Path) -> Result<zip::ZipArchive<std::io::BufReader<std::fs::File>>, FormatError> {
+    super::regular_len(path)?;
     let f = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;
-    zip::ZipArchive::new(std::io::BufReader::new(f)).map_err(|e| FormatError::Zip(format!("{}: {e}", path.display())))
+    let z = zip::ZipArchive::new(std::io::BufReader::new(f))
+        .map_err(|e| FormatError::Zip(format!("{}: {e}", path.display())))?;
+    // the zip reader keys entries by name, so of two entries with one name
+    // only the last is seen: count the central directory's records instead
+    if let Some(records) = central_directory_records(path) {
+        if records != z.len() as u64 {
+            return Err(FormatError::Zip(format!(
+                "{}: {records} entries in the central directory but {} distinct names: an entry name appears more than once",
+                path.display(),
+                z.len()
+            )));
+        }
+    }
+    Ok(z)
+}
+
+/// The entry count of a zip's end-of-central-directory record (zip64 too),
+/// `None` if it cannot be found (the zip reader then reports the damage).
+fn central_directory_records(path: &Path) -> Option<u64> {
+    use std::io::{Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let tail_len = len.min(22 + 65535);
+    f.seek(SeekFrom::Start(len - tail_len)).ok()?;
+    let mut tail = vec![0u8; tail_len as usize];
+    f.read_exact(&mut tail).ok()?;
+    let at = (0..tail.len().saturating_sub(21)).rev().find(|&i| tail[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])?;
+    let u16_at = |b: &[u8], i: usize| u16::from_le_bytes([b[i], b[i + 1]]);
+    let count = u16_at(&tail, at + 10);
+    if count != 0xffff {
+        return Some(count as u64);
+    }
+    // zip64: the locator is the 20 bytes before the record
+    let loc = at.checked_sub(20)?;
+    if tail[loc..loc + 4] != [0x50, 0x4b, 0x06, 0x07] {
+        return None;
+    }
+    let offset = u64::from_le_bytes(tail[loc + 8..loc + 16].try_into().ok()?);
+    f.seek(SeekFrom::Start(offset)).ok()?;
+    let mut rec = [0u8; 56];
+    f.read_exact(&mut rec).ok()?;
+    if rec[..4] != [0x50, 0x4b, 0x06, 0x06] {
+        return None;
+    }
+    Some(u64::from_le_bytes(rec[32..40].try_into().ok()?))
 }
 
 /// Names of a zip archive's entries (directories excluded), in entry order.
@@ -356,9 +421,7 @@ pub struct StackManifest {
 
 /// Reads an image stack from its manifest.
 pub fn read_image_stack(manifest: &Path, opts: &ArchiveOptions) -> Result<Btf, FormatError> {
-    let text = std::fs::read_to_string(manifest).map_err(|e| FormatError::io(manifest, e))?;
-    let m: StackManifest =
-        ron::from_str(&text).map_err(|e| FormatError::invalid(manifest.display().to_string(), e.to_string()))?;
+    let m = read_manifest(manifest)?;
     let base = manifest.parent().unwrap_or(Path::new("."));
     let mut opts = opts.clone();
     if let Some(s) = m.srgb_8bit {
@@ -372,6 +435,24 @@ pub fn read_image_stack(manifest: &Path, opts: &ArchiveOptions) -> Result<Btf, F
         .map(|(index, e)| Item { index, name: e.file.clone(), view: e.view, light: e.light })
         .collect();
     assemble(Source::Files(files), items, &manifest.display().to_string(), &opts)
+}
+
+/// Manifests longer than this are refused (a million entries take ~100 MB).
+const MAX_MANIFEST_BYTES: u64 = 256 << 20;
+
+fn read_manifest(manifest: &Path) -> Result<StackManifest, FormatError> {
+    let bytes = super::read_file_within(manifest, MAX_MANIFEST_BYTES)?;
+    let text = String::from_utf8(bytes)
+        .map_err(|_| FormatError::invalid(manifest.display().to_string(), "not UTF-8 text"))?;
+    ron::from_str(&text).map_err(|e| FormatError::invalid(manifest.display().to_string(), e.to_string()))
+}
+
+/// The image files an image-stack manifest names, resolved against its
+/// directory, in manifest order: what a node reading the stack depends on.
+pub fn stack_members(manifest: &Path) -> Result<Vec<PathBuf>, FormatError> {
+    let m = read_manifest(manifest)?;
+    let base = manifest.parent().unwrap_or(Path::new("."));
+    Ok(m.images.iter().map(|e| base.join(&e.file)).collect())
 }
 
 /// File format of written stacks.

@@ -46,6 +46,7 @@ fn read_from<R: Read>(r: &mut Bin<R>, prefix: &[u8], budget_bytes: u64) -> Resul
     let mut btf = Btf::zeros(w, h, c, views, lights, budget_bytes)?;
     let (nv, nl, t) = (btf.views().len(), btf.lights().len(), btf.texels());
     let cos: Vec<f32> = bonn::light_cosines(btf.lights());
+    bonn::check_flag_cosines(common.meta.cosine, &cos)?;
     let per_chunk = w * scan;
     for (ci, chunk) in stored.chunks(per_chunk).enumerate() {
         let size = r.u32("chunk size")? as u64;

@@ -235,7 +235,43 @@ pub(crate) fn read_directions<R: Read>(r: &mut Bin<R>) -> Result<(Angles, Angles
             r.skip("light list", l * 8)?;
         }
     }
+    check_angles("view", &views)?;
+    check_angles("light", &lights)?;
     Ok((views, lights))
+}
+
+/// Stored directions must be finite, on or above the horizon (theta in
+/// [0, pi/2], with f32 slack) and phi within one turn either way.
+fn check_angles(what: &str, angles: &[[f32; 2]]) -> Result<(), FormatError> {
+    use std::f32::consts::{FRAC_PI_2, TAU};
+    const SLACK: f32 = 1e-4;
+    for (i, &[theta, phi]) in angles.iter().enumerate() {
+        if !(theta.is_finite() && phi.is_finite() && (-SLACK..=FRAC_PI_2 + SLACK).contains(&theta) && phi.abs() <= TAU + SLACK) {
+            return Err(FormatError::invalid(
+                "direction table",
+                format!("{what} {i} has theta {theta} and phi {phi} radians: theta must be in [0, pi/2], phi in [-2 pi, 2 pi]"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Lights more grazing than this cannot carry the cosine flag: dividing by
+/// their cosine (about -4e-8 at 90 degrees in f32) would blow values up.
+pub(crate) const MIN_FLAG_COSINE: f32 = 1e-3;
+
+/// Errors if the cosine flag is set and a light is too grazing to divide by.
+pub(crate) fn check_flag_cosines(cosine: bool, cos: &[f32]) -> Result<(), FormatError> {
+    match cos.iter().position(|&c| c.is_nan() || c < MIN_FLAG_COSINE) {
+        Some(l) if cosine => Err(FormatError::invalid(
+            "direction table",
+            format!(
+                "light {l} has cos(theta) {}, too grazing for the cosine flag (at least {MIN_FLAG_COSINE})",
+                cos[l]
+            ),
+        )),
+        _ => Ok(()),
+    }
 }
 
 pub(crate) fn write_directions<W: Write>(
@@ -360,6 +396,7 @@ pub(crate) fn sampling(angles: &[[f32; 2]]) -> Sampling {
 /// a buffered reader positioned at the start, and the file length.
 pub(crate) fn open(path: &std::path::Path) -> Result<(Vec<u8>, Bin<std::io::BufReader<std::fs::File>>), FormatError> {
     use std::io::{Seek, SeekFrom};
+    super::regular_len(path)?;
     let mut f = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;
     let len = f.metadata().map_err(|e| FormatError::io(path, e))?.len();
     let mut prefix = Vec::with_capacity(16);

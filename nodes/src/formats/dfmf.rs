@@ -416,6 +416,7 @@ impl Dfmf {
         // f16 rounding can overflow to infinity
         parts.validate()?;
         let light_cos = bonn::light_cosines(&parts.lights);
+        bonn::check_flag_cosines(parts.meta.cosine, &light_cos)?;
         let panels = parts
             .channels
             .iter()

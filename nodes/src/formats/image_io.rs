@@ -88,7 +88,7 @@ impl ImageKind {
 
 /// Reads an image file (kind from its content).
 pub fn read_image(path: &Path, opts: &ReadOptions) -> Result<Image, FormatError> {
-    let bytes = super::read_file(path)?;
+    let bytes = super::read_file_within(path, MAX_IMAGE_FILE_BYTES)?;
     decode_image_bytes(&bytes, &path.display().to_string(), opts)
 }
 
@@ -106,6 +106,50 @@ fn names(channels: usize) -> Vec<&'static str> {
 /// that size is allocated, however short the file; the `image` crate's own
 /// allocation limit is set from it too.
 pub const MAX_IMAGE_BYTES: u64 = 1 << 30;
+
+/// The longest image file the readers open: no encoding of an image within
+/// [`MAX_IMAGE_BYTES`] of f32 samples is longer than twice that.
+pub const MAX_IMAGE_FILE_BYTES: u64 = 2 * MAX_IMAGE_BYTES + (1 << 20);
+
+/// Checks an image file before anything decodes it: a regular file (not a
+/// FIFO, device or directory) of at most [`MAX_IMAGE_FILE_BYTES`], whose
+/// header (PNG, JPEG, EXR: every layer) claims at most `limit` bytes of f32
+/// samples. Reads the header only, so a 300-byte file claiming 10^10 pixels
+/// is refused without allocating them.
+pub fn check_image_file(path: &Path, limit: u64) -> Result<(), FormatError> {
+    use std::io::Read;
+    let len = super::regular_len(path)?;
+    let what = path.display().to_string();
+    if len > MAX_IMAGE_FILE_BYTES {
+        return Err(FormatError::invalid(&what, format!("{len} bytes, longer than any image meso reads")));
+    }
+    let mut prefix = Vec::new();
+    let f = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;
+    f.take(16).read_to_end(&mut prefix).map_err(|e| FormatError::io(path, e))?;
+    match ImageKind::sniff(&prefix) {
+        Some(ImageKind::Exr) => {
+            let meta = exr::meta::MetaData::read_from_file(path, false).map_err(|e| FormatError::image(&what, e))?;
+            for h in &meta.headers {
+                let (w, hh, c) = (h.layer_size.width(), h.layer_size.height(), h.channels.list.len());
+                check_image_size(&what, w as u64, hh as u64, c as u64, limit)?;
+            }
+            Ok(())
+        }
+        Some(ImageKind::Png) | Some(ImageKind::Jpeg) => {
+            use image::ImageDecoder;
+            let decoder = image::ImageReader::open(path)
+                .map_err(|e| FormatError::io(path, e))?
+                .with_guessed_format()
+                .map_err(|e| FormatError::io(path, e))?
+                .into_decoder()
+                .map_err(|e| FormatError::image(&what, e))?;
+            let (w, h) = decoder.dimensions();
+            check_image_size(&what, w as u64, h as u64, decoder.color_type().channel_count() as u64, limit)
+        }
+        // the readers that take these check their headers themselves
+        _ => Ok(()),
+    }
+}
 
 /// Decodes image bytes; `what` names the source in errors. Images whose f32
 /// samples would exceed [`MAX_IMAGE_BYTES`] are an [`FormatError::ImageTooLarge`].

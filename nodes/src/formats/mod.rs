@@ -33,8 +33,8 @@ mod panels;
 mod srgb;
 
 pub use archive::{
-    read_angle_archive, read_angle_dir, read_image_stack, write_image_stack, ArchiveOptions, StackEntry, StackFormat,
-    StackManifest,
+    read_angle_archive, read_angle_dir, read_image_stack, stack_members, write_image_stack, ArchiveOptions, StackEntry,
+    StackFormat, StackManifest,
 };
 pub use bdif::{encode_bdif, read_bdif, read_bdif_bytes, write_bdif};
 pub use bonn::{BtfMeta, Signature};
@@ -45,8 +45,8 @@ pub use dfmf::{
 pub use fmf::{read_fmf, read_fmf_bytes, Fmf};
 pub use hdr::{decode_hdr, HdrOrientation};
 pub use image_io::{
-    decode_image_bytes, encode_exr, encode_png, read_image, write_exr, write_png, ImageKind, NegativePolicy,
-    PngOptions, ReadOptions, MAX_IMAGE_BYTES,
+    check_image_file, decode_image_bytes, encode_exr, encode_png, read_image, write_exr, write_png, ImageKind,
+    NegativePolicy, PngOptions, ReadOptions, MAX_IMAGE_BYTES, MAX_IMAGE_FILE_BYTES,
 };
 pub use srgb::{linear_to_srgb, srgb_to_linear};
 
@@ -124,7 +124,34 @@ impl FormatError {
 
 /// Reads a whole file, naming the path in the error.
 pub(crate) fn read_file(path: &std::path::Path) -> Result<Vec<u8>, FormatError> {
-    std::fs::read(path).map_err(|e| FormatError::io(path, e))
+    read_file_within(path, u64::MAX)
+}
+
+/// Reads a regular file of at most `limit` bytes. Directories, FIFOs and
+/// devices are refused by type before opening (a FIFO blocks, `/dev/zero`
+/// never ends), a longer file before reading it.
+pub fn read_file_within(path: &std::path::Path, limit: u64) -> Result<Vec<u8>, FormatError> {
+    use std::io::Read;
+    let len = regular_len(path)?;
+    if len > limit {
+        return Err(FormatError::invalid(path.display().to_string(), format!("{len} bytes, more than the {limit} allowed")));
+    }
+    let f = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;
+    let mut b = Vec::with_capacity(len as usize);
+    f.take(limit.saturating_add(1)).read_to_end(&mut b).map_err(|e| FormatError::io(path, e))?;
+    if b.len() as u64 > limit {
+        return Err(FormatError::invalid(path.display().to_string(), format!("grew past the {limit} bytes allowed")));
+    }
+    Ok(b)
+}
+
+/// The length of a regular file; an error naming what it is otherwise.
+pub fn regular_len(path: &std::path::Path) -> Result<u64, FormatError> {
+    let m = std::fs::metadata(path).map_err(|e| FormatError::io(path, e))?;
+    match meso_engine::fsutil::not_regular(&m) {
+        None => Ok(m.len()),
+        Some(kind) => Err(FormatError::invalid(path.display().to_string(), format!("is {kind}, not a regular file"))),
+    }
 }
 
 /// Writes bytes to a file, naming the path in the error. Node adapters should
