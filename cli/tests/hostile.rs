@@ -109,7 +109,9 @@ fn directories_fifos_and_devices_as_inputs_are_refused_by_type() {
     let fifo = d.path("fifo.png");
     assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
     let load = |p: &str| {
-        format!(r#"Recipe(version: 2, nodes: {{ "img": LoadImage(path: "{p}"), "s": SaveImage(image: "img", path: "o.png") }}, outputs: ["s"])"#)
+        format!(
+            r#"Recipe(version: 2, nodes: {{ "img": LoadImage(path: "{p}"), "s": SaveImage(image: "img", path: "o.png") }}, outputs: ["s"])"#
+        )
     };
     for (file, kind) in [("adir.png", "is a directory"), ("fifo.png", "is a FIFO"), ("/dev/zero", "is a device")] {
         d.write("r.ron", &load(file));
@@ -298,15 +300,26 @@ fn parameters_and_arguments_out_of_range_are_refused() {
     let synth = r#""b": Synth(width: 4, height: 4, brdf: Lambertian(albedo: (0.5, 0.5, 0.5)), views: Rings(rings: 1, max_theta_deg: 30.0), lights: Rings(rings: 1, max_theta_deg: 30.0))"#;
     let cases = [
         (base(synth, r#""b.metrcs""#), vec!["no output `metrcs`"]),
-        (base(&format!(r#"{synth}, "f": Factorize(btf: "b", method: Global(rank: Fixed(0)))"#), r#""f""#), vec!["node `f`", "rank must be at least 1"]),
+        (
+            base(&format!(r#"{synth}, "f": Factorize(btf: "b", method: Global(rank: Fixed(0)))"#), r#""f""#),
+            vec!["node `f`", "rank must be at least 1"],
+        ),
         (
             base(
-                &format!(r#"{synth}, "a": Align(btf: "b"), "f": FactorizeAligned(btf: "b", frames: "a.frames", rank: 2, fit: (iterations: 1000000000, cg_iterations: 8))"#),
+                &format!(
+                    r#"{synth}, "a": Align(btf: "b"), "f": FactorizeAligned(btf: "b", frames: "a.frames", rank: 2, fit: (iterations: 1000000000, cg_iterations: 8))"#
+                ),
                 r#""f""#,
             ),
             vec!["node `f`", "iterations must be at most"],
         ),
-        (base(&synth.replace("max_theta_deg: 30.0), lights", "max_theta_deg: 30.0), exposure: 1e308, lights"), r#""b""#), vec!["exposure"]),
+        (
+            base(
+                &synth.replace("max_theta_deg: 30.0), lights", "max_theta_deg: 30.0), exposure: 1e308, lights"),
+                r#""b""#,
+            ),
+            vec!["exposure"],
+        ),
         (base(&synth.replace("albedo: (0.5, 0.5, 0.5)", "albedo: (1e308, 0.5, 0.5)"), r#""b""#), vec!["albedo"]),
         (base(&synth.replace("\"b\"", "\"b\\u{1b}[31mred\""), r#""x""#), vec!["control characters", "\\u{1b}"]),
     ];
@@ -352,7 +365,10 @@ fn huge_graphs_validate_without_overflowing_the_stack() {
     assert!(o.status.success(), "{}", stderr(&o));
 
     // a cycle through the whole chain is found and named
-    d.write("cycle.ron", &s.replace("\"n1\": Compare(reference: \"n0\"", &format!("\"n1\": Compare(reference: \"n{}\"", n - 1)));
+    d.write(
+        "cycle.ron",
+        &s.replace("\"n1\": Compare(reference: \"n0\"", &format!("\"n1\": Compare(reference: \"n{}\"", n - 1)),
+    );
     refused(&d.run(&["check", "cycle.ron"]), &["cycle: n1 -> n2 -> n3"]);
 
     // many writers: the duplicate-path check is linear too
@@ -367,7 +383,8 @@ fn huge_graphs_validate_without_overflowing_the_stack() {
 fn sweeps_are_bounded_by_the_nodes_they_create() {
     let d = Dir::new();
     let values: Vec<String> = (0..1000).map(|i| i.to_string()).collect();
-    let templates: Vec<String> = (0..200).map(|t| format!(r#""t{t}": Compare(reference: "img", result: "img")"#)).collect();
+    let templates: Vec<String> =
+        (0..200).map(|t| format!(r#""t{t}": Compare(reference: "img", result: "img")"#)).collect();
     let recipe = format!(
         r#"Recipe(version: 2, nodes: {{
         "img": LoadImage(path: "in.png"),

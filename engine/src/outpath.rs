@@ -15,9 +15,7 @@ pub fn relative(p: &Path) -> Result<PathBuf, String> {
         match c {
             Component::Normal(n) => out.push(n),
             Component::CurDir => {}
-            Component::ParentDir => {
-                return Err(format!("`{}` climbs out of the output directory with `..`", shown(p)))
-            }
+            Component::ParentDir => return Err(format!("`{}` climbs out of the output directory with `..`", shown(p))),
             Component::RootDir | Component::Prefix(_) => {
                 return Err(format!("`{}` is absolute; output paths are relative to the output directory", shown(p)))
             }

@@ -163,18 +163,40 @@ impl Graph {
                 read.entry(canon(p)).or_insert_with(|| format!("an input of node `{}`", n.name));
             }
         }
+        // writes share directories: resolve each directory once
+        let mut dirs: HashMap<PathBuf, (Option<PathBuf>, PathBuf)> = HashMap::new();
         for n in &self.nodes {
             for (fo, rel) in &n.writes {
                 let span = n.param_spans.get(&fo.field).copied().unwrap_or(n.span);
-                if let Some(link) = crate::outpath::symlink_on_the_way(out_dir, rel) {
+                let parent = rel.parent().unwrap_or(Path::new("")).to_path_buf();
+                let (dir_link, dir_resolved) = dirs
+                    .entry(parent.clone())
+                    .or_insert_with(|| {
+                        (
+                            crate::outpath::symlink_on_the_way(out_dir, &parent),
+                            crate::outpath::resolved(out_dir, &parent),
+                        )
+                    })
+                    .clone();
+                let file_link = || {
+                    let p = out_dir.join(rel);
+                    std::fs::symlink_metadata(&p).is_ok_and(|m| m.file_type().is_symlink()).then_some(p)
+                };
+                if let Some(link) = dir_link.or_else(file_link) {
                     errs.push(
                         Some(&n.name),
                         span,
-                        format!("`{}`: output {} goes through the symbolic link {}", fo.field, shown(rel), link.display()),
+                        format!(
+                            "`{}`: output {} goes through the symbolic link {}",
+                            fo.field,
+                            shown(rel),
+                            link.display()
+                        ),
                     );
                     continue;
                 }
-                if let Some(what) = read.get(&crate::outpath::resolved(out_dir, rel)) {
+                let target = dir_resolved.join(rel.file_name().unwrap_or_default());
+                if let Some(what) = read.get(&target) {
                     errs.push(
                         Some(&n.name),
                         span,
@@ -251,7 +273,10 @@ impl Errs<'_> {
 /// A node name for messages: control characters (terminal escapes) shown
 /// escaped, long names cut.
 fn shown_name(name: &str) -> String {
-    let escaped: String = name.chars().flat_map(|c| if c.is_control() { c.escape_default().collect::<Vec<_>>() } else { vec![c] }).collect();
+    let escaped: String = name
+        .chars()
+        .flat_map(|c| if c.is_control() { c.escape_default().collect::<Vec<_>>() } else { vec![c] })
+        .collect();
     truncate(&escaped, 200)
 }
 

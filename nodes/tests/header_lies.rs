@@ -344,7 +344,11 @@ fn hostile_cases() {
         let dfmf = dfmf_bytes();
         let od = offsets(&dfmf, 10);
         let mut d = dfmf.clone();
-        putf(&mut d, if at == view_theta { od.view_count + 4 } else { od.first_light_count + 4 + (at - light_theta) }, v);
+        putf(
+            &mut d,
+            if at == view_theta { od.view_count + 4 } else { od.first_light_count + 4 + (at - light_theta) },
+            v,
+        );
         assert_err(case, read_dfmf_bytes(&d), &["direction table"]);
     }
     // a light at theta 90 with the cosine flag: cos is about -4e-8 in f32

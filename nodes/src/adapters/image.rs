@@ -241,7 +241,8 @@ impl Node for SaveImage {
 /// One paragraph about a data file for `meso inspect`: images (size,
 /// channels, bit depth) and Meso cache entries.
 pub fn describe_file(path: &Path) -> Result<String, String> {
-    let bytes = crate::formats::read_file_within(path, crate::formats::MAX_IMAGE_FILE_BYTES).map_err(|e| e.to_string())?;
+    let bytes =
+        crate::formats::read_file_within(path, crate::formats::MAX_IMAGE_FILE_BYTES).map_err(|e| e.to_string())?;
     if format_of(path).is_some() {
         crate::formats::check_image_file(path, crate::formats::MAX_IMAGE_BYTES).map_err(|e| e.to_string())?;
     }

@@ -50,14 +50,17 @@ fn brdf_scales(b: &Brdf) -> Vec<(&'static str, f64)> {
         Brdf::Lambertian { albedo } => rgb("albedo", albedo),
         Brdf::BlinnPhong { specular, exponent } => [rgb("specular", specular), vec![("exponent", *exponent)]].concat(),
         Brdf::Ward { specular, alpha_x, alpha_y } => {
-            [rgb("specular", specular), vec![("1 / alpha_x", 1.0 / *alpha_x), ("1 / alpha_y", 1.0 / *alpha_y)]]
-                .concat()
+            [rgb("specular", specular), vec![("1 / alpha_x", 1.0 / *alpha_x), ("1 / alpha_y", 1.0 / *alpha_y)]].concat()
         }
         Brdf::AshikhminShirley { diffuse, specular, nu, nv } => {
             [rgb("diffuse", diffuse), rgb("specular", specular), vec![("nu", *nu), ("nv", *nv)]].concat()
         }
-        Brdf::Ggx { specular, roughness } => [rgb("specular", specular), vec![("1 / roughness", 1.0 / *roughness)]].concat(),
-        Brdf::Mix(parts) => parts.iter().flat_map(|(w, b)| [vec![("Mix weight", *w)], brdf_scales(b)].concat()).collect(),
+        Brdf::Ggx { specular, roughness } => {
+            [rgb("specular", specular), vec![("1 / roughness", 1.0 / *roughness)]].concat()
+        }
+        Brdf::Mix(parts) => {
+            parts.iter().flat_map(|(w, b)| [vec![("Mix weight", *w)], brdf_scales(b)].concat()).collect()
+        }
     }
 }
 

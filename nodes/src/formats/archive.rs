@@ -442,8 +442,8 @@ const MAX_MANIFEST_BYTES: u64 = 256 << 20;
 
 fn read_manifest(manifest: &Path) -> Result<StackManifest, FormatError> {
     let bytes = super::read_file_within(manifest, MAX_MANIFEST_BYTES)?;
-    let text = String::from_utf8(bytes)
-        .map_err(|_| FormatError::invalid(manifest.display().to_string(), "not UTF-8 text"))?;
+    let text =
+        String::from_utf8(bytes).map_err(|_| FormatError::invalid(manifest.display().to_string(), "not UTF-8 text"))?;
     ron::from_str(&text).map_err(|e| FormatError::invalid(manifest.display().to_string(), e.to_string()))
 }
 

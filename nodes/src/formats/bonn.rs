@@ -246,7 +246,11 @@ fn check_angles(what: &str, angles: &[[f32; 2]]) -> Result<(), FormatError> {
     use std::f32::consts::{FRAC_PI_2, TAU};
     const SLACK: f32 = 1e-4;
     for (i, &[theta, phi]) in angles.iter().enumerate() {
-        if !(theta.is_finite() && phi.is_finite() && (-SLACK..=FRAC_PI_2 + SLACK).contains(&theta) && phi.abs() <= TAU + SLACK) {
+        if !(theta.is_finite()
+            && phi.is_finite()
+            && (-SLACK..=FRAC_PI_2 + SLACK).contains(&theta)
+            && phi.abs() <= TAU + SLACK)
+        {
             return Err(FormatError::invalid(
                 "direction table",
                 format!("{what} {i} has theta {theta} and phi {phi} radians: theta must be in [0, pi/2], phi in [-2 pi, 2 pi]"),

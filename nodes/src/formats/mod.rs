@@ -134,7 +134,10 @@ pub fn read_file_within(path: &std::path::Path, limit: u64) -> Result<Vec<u8>, F
     use std::io::Read;
     let len = regular_len(path)?;
     if len > limit {
-        return Err(FormatError::invalid(path.display().to_string(), format!("{len} bytes, more than the {limit} allowed")));
+        return Err(FormatError::invalid(
+            path.display().to_string(),
+            format!("{len} bytes, more than the {limit} allowed"),
+        ));
     }
     let f = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;
     let mut b = Vec::with_capacity(len as usize);
