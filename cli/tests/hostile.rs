@@ -58,7 +58,7 @@ fn output_paths_that_leave_the_output_directory_are_refused_at_load_time() {
     }
     // a Report table and crack sites, the other writers
     let report = r#"Recipe(version: 2, nodes: {
-        "c": Crack(width: 16, height: 16, seed: 1),
+        "c": Crack(width: 64, height: 64, seed: 1, scales: [(sites: 15, crack_width: 2.0)]),
         "sites": SaveSites(pattern: "c", path: "../self.ron"),
     }, outputs: ["sites"])"#;
     d.write("r2.ron", report);
@@ -84,7 +84,7 @@ fn a_recipe_may_not_write_what_it_reads_nor_two_nodes_one_file() {
     d.write("self.ron", &save_as("in.png"));
     refused(&d.run(&["run", "self.ron", "--out", "."]), &["save", "overwrite", "input of node `img`"]);
     let sites = r#"Recipe(version: 2, nodes: {
-        "c": Crack(width: 16, height: 16, seed: 1),
+        "c": Crack(width: 64, height: 64, seed: 1, scales: [(sites: 15, crack_width: 2.0)]),
         "sites": SaveSites(pattern: "c", path: "sites.ron"),
     }, outputs: ["sites"])"#;
     d.write("sites.ron", sites);
@@ -408,5 +408,5 @@ fn a_huge_parameter_makes_a_short_error() {
     assert_eq!(o.status.code(), Some(2));
     assert!(o.stderr.len() < 64 << 10, "{} bytes of error", o.stderr.len());
     let err = stderr(&o);
-    assert!(err.contains("bytes in all") && err.contains("does not exist"), "{}", &err[..err.len().min(2000)]);
+    assert!(err.contains("bytes in all") && err.contains("input file"), "{}", &err[..err.len().min(2000)]);
 }
