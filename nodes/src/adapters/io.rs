@@ -205,7 +205,7 @@ fn write_streamed(
     write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> Result<(), crate::formats::FormatError>,
 ) -> Result<u64, NodeError> {
     use std::io::Write;
-    let path = ctx.output_path(rel);
+    let path = ctx.output_path(rel)?;
     let fail = |e: &dyn std::fmt::Display| NodeError::new(format!("cannot write {}: {e}", path.display()));
     let dir = path.parent().ok_or_else(|| fail(&"no parent directory"))?;
     std::fs::create_dir_all(dir).map_err(|e| fail(&e))?;

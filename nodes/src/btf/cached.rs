@@ -207,7 +207,7 @@ mod tests {
         let mut bytes = Vec::new();
         c.encode(&mut bytes);
         assert_eq!(Btf::decode_value(&bytes).unwrap().as_any().downcast_ref::<Btf>(), Some(&b));
-        assert!(c.resident_bytes() < b.resident_bytes() / 4);
+        assert!(BtfSource::resident_bytes(c) < BtfSource::resident_bytes(&b) / 4);
         // The stream decoder gives the dense BTF back.
         let dense = Btf::decode_file(object_of(&b, dir.path())).unwrap();
         assert_eq!(dense.as_any().downcast_ref::<Btf>(), Some(&b));
