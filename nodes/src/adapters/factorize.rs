@@ -5,8 +5,8 @@ use super::common::{copy_bytes, dense, dense_bytes, over_budget, source, BTF_TYP
 use crate::decorrelate::{decorrelate, fit_transform, ColourModel, Transformed};
 use crate::factorize::stream::{factorize_stream, StreamParams};
 use crate::factorize::{
-    evaluate, evaluate_source, factorize, refactor_low_rank, EvalOptions, FactorizeParams, Factorized, Method, Partition,
-    Rank,
+    evaluate, evaluate_source, factorize, refactor_low_rank, EvalOptions, FactorizeParams, Factorized, Method,
+    Partition, Rank,
 };
 use crate::linalg::{Solver, DEFAULT_OVERSAMPLE, DEFAULT_POWER_ITERS};
 use crate::{Btf, BtfSource};
