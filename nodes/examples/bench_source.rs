@@ -136,8 +136,10 @@ impl BtfSource for Procedural {
             *o = row[c * m + r];
         }
     }
-    fn decode_image(&self, _: usize, _: usize, _: &mut [f32]) {
-        unimplemented!("the generator is read in texel chunks only")
+    fn decode_image(&self, v: usize, l: usize, out: &mut [f32]) {
+        for (t, px) in out.chunks_exact_mut(3).enumerate() {
+            self.decode(v, l, t % self.w, t / self.w, px);
+        }
     }
     fn read_texels(&self, start: usize, count: usize, out: &mut [f32]) -> Result<(), BtfError> {
         let m = self.angular_count();

@@ -241,6 +241,14 @@ impl Node for SaveImage {
 /// One paragraph about a data file for `meso inspect`: images (size,
 /// channels, bit depth) and Meso cache entries.
 pub fn describe_file(path: &Path) -> Result<String, String> {
+    // Bonn containers, zips, directories and stacks: the format module reads their headers only.
+    if format_of(path).is_none() {
+        if let Ok(d) = crate::formats::describe(path) {
+            // The CLI names the file itself.
+            let name = format!("{}: ", path.display());
+            return Ok(d.strip_prefix(&name).map(str::to_string).unwrap_or(d));
+        }
+    }
     let bytes =
         crate::formats::read_file_within(path, crate::formats::MAX_IMAGE_FILE_BYTES).map_err(|e| e.to_string())?;
     if format_of(path).is_some() {
@@ -283,6 +291,15 @@ pub fn describe_file(path: &Path) -> Result<String, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shipped_bonn_fixtures_are_described() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/formats");
+        for (f, model) in [("dfmf_rgb.btf", "colour model 0"), ("dfmf_model11.btf", "colour model 11")] {
+            let d = describe_file(&dir.join(f)).unwrap();
+            assert!(d.contains("16 x 12 texels") && d.contains(model), "{f}: {d}");
+        }
+    }
 
     fn gradient(w: usize, h: usize, c: usize) -> Image {
         let data = (0..w * h * c).map(|i| (i % 256) as f32 / 255.0).collect();
